@@ -1,0 +1,80 @@
+"""Frozen per-stage configuration with units and the paper's values.
+
+Every field of every stage config is also a ROS parameter of ``matcher_node`` with the name
+``<stage>.<field>`` (for example ``criteria.length_ratio_max``), and ``config/matcher.yaml`` holds the
+defaults. Invalid values raise :class:`ConfigError` naming the field and what is allowed.
+
+Paper: "Sparse matching via point and line feature fusion for robust aerial triangulation of
+photovoltaic power stations' thermal infrared imagery", Table 1 (delta_1..delta_4) and section 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from .errors import ConfigError
+
+
+def check_range(obj: Any, name: str, low: float | None = None, high: float | None = None, *,
+                low_open: bool = False) -> None:
+    """Raise ConfigError unless ``obj.name`` is a finite number within [low, high]."""
+    value = getattr(obj, name)
+    label = f'{type(obj).__name__}.{name}'
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        msg = f'{label} must be a finite number, got {value!r}'
+        raise ConfigError(msg)
+    if low is not None and (value <= low if low_open else value < low):
+        msg = f'{label} must be {">" if low_open else ">="} {low}, got {value}'
+        raise ConfigError(msg)
+    if high is not None and value > high:
+        msg = f'{label} must be <= {high}, got {value}'
+        raise ConfigError(msg)
+
+
+def check_choice(obj: Any, name: str, choices: tuple[str, ...]) -> None:
+    """Raise ConfigError unless ``obj.name`` is one of ``choices``."""
+    value = getattr(obj, name)
+    if value not in choices:
+        msg = f'{type(obj).__name__}.{name} must be one of {", ".join(choices)}, got {value!r}'
+        raise ConfigError(msg)
+
+
+@dataclass(frozen=True)
+class BlockConfig:
+    """Block classification into PV and background (paper 2.1)."""
+
+    block_size_px: int = 100  # paper: 100 x 100 px blocks
+    blue_threshold: float = 64.0  # paper: mean B <= 64 -> PV (ironbow-like RGB palettes)
+
+    def __post_init__(self) -> None:
+        check_range(self, 'block_size_px', 8, 4096)
+        check_range(self, 'blue_threshold', 0, 255)
+
+
+@dataclass(frozen=True)
+class CriteriaConfig:
+    """Mismatch rejection criteria (paper 2.2.1-2.3.2, Table 1)."""
+
+    length_ratio_max: float = 0.1  # paper's delta_1: longer/shorter - 1 above this -> rejected
+    slope_difference_max: float = 0.2  # paper's delta_2: ||k1| - |k2|| above this -> rejected
+    footprint_overlap_min: float = 0.5  # paper's delta_3 (50 %): pairs below are not matched
+    reprojection_error_max_px: float = 3.0  # paper's delta_4: forward-intersection reprojection
+    post_adjustment_rmse_factor: float = 3.0  # paper 2.2.3: residual > 3 x RMSE -> rejected
+
+    def __post_init__(self) -> None:
+        check_range(self, 'length_ratio_max', 0.0, low_open=True)
+        check_range(self, 'slope_difference_max', 0.0, low_open=True)
+        check_range(self, 'footprint_overlap_min', 0.0, 1.0)
+        check_range(self, 'reprojection_error_max_px', 0.0, low_open=True)
+        check_range(self, 'post_adjustment_rmse_factor', 1.0)
+
+
+def replace(config: Any, **changes: Any) -> Any:
+    """A copy of a frozen config with fields changed (validated again)."""
+    return dataclasses.replace(config, **changes)
+
+
+__all__ = ['BlockConfig', 'CriteriaConfig', 'check_choice', 'check_range', 'field', 'replace']

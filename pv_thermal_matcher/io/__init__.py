@@ -1,0 +1,1 @@
+"""Bag reading and writing (MCAP), exports and reports; no rclpy."""

@@ -1,0 +1,1 @@
+"""Survey simulator (PV station scene, thermal rendering, flight plan, sensors) and evaluator."""
