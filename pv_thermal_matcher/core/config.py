@@ -77,4 +77,45 @@ def replace(config: Any, **changes: Any) -> Any:
     return dataclasses.replace(config, **changes)
 
 
-__all__ = ['BlockConfig', 'CriteriaConfig', 'check_choice', 'check_range', 'field', 'replace']
+__all__ = ['BlockConfig', 'CriteriaConfig', 'check_choice', 'check_range', 'field', 'flatten',
+           'replace', 'unflatten']
+
+
+def flatten(config: Any, prefix: str = '') -> dict[str, Any]:
+    """Nested frozen config -> flat ``{'stage.field': value}`` (the ROS parameter names)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        name = f'{prefix}{f.name}'
+        if dataclasses.is_dataclass(value):
+            out.update(flatten(value, f'{name}.'))
+        else:
+            out[name] = value
+    return out
+
+
+def unflatten(cls: type, values: dict[str, Any], prefix: str = '') -> Any:
+    """Build a nested frozen config of type ``cls`` from defaults overridden by flat ``values``.
+
+    Unknown names raise ConfigError, so a typo in a parameter file is reported, not ignored.
+    """
+    known = set(flatten(cls(), prefix))
+    unknown = sorted(k for k in values if k.startswith(prefix) and k not in known)
+    if unknown and not prefix:
+        msg = f'unknown configuration names: {", ".join(unknown)}'
+        raise ConfigError(msg)
+    kwargs: dict[str, Any] = {}
+    defaults = cls()
+    for f in dataclasses.fields(cls):
+        name = f'{prefix}{f.name}'
+        default = getattr(defaults, f.name)
+        if dataclasses.is_dataclass(default):
+            kwargs[f.name] = unflatten(type(default), values, f'{name}.')
+        elif name in values:
+            value = values[name]
+            if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+                value = float(value)
+            if isinstance(default, tuple) and isinstance(value, list):
+                value = tuple(value)
+            kwargs[f.name] = value
+    return cls(**kwargs)
