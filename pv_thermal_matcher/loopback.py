@@ -15,7 +15,8 @@ PROFILE_PATH = Path(__file__).resolve().parent.parent / 'config' / 'fastdds_loop
 DEFAULT_DOMAIN_ID = 77
 
 
-def loopback_env(domain_id: int | None = None, base: dict[str, str] | None = None) -> dict[str, str]:
+def loopback_env(domain_id: int | None = None,
+                 base: dict[str, str] | None = None) -> dict[str, str]:
     """A copy of ``base`` (default os.environ) with discovery range, domain id and profile set."""
     env = dict(os.environ if base is None else base)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'

@@ -1,8 +1,8 @@
 """Frozen per-stage configuration with units and the paper's values.
 
 Every field of every stage config is also a ROS parameter of ``matcher_node`` with the name
-``<stage>.<field>`` (for example ``criteria.length_ratio_max``), and ``config/matcher.yaml`` holds the
-defaults. Invalid values raise :class:`ConfigError` naming the field and what is allowed.
+``<stage>.<field>`` (for example ``criteria.length_ratio_max``), and ``config/matcher.yaml``
+holds the defaults. Invalid values raise :class:`ConfigError` naming the field and what is allowed.
 
 Paper: "Sparse matching via point and line feature fusion for robust aerial triangulation of
 photovoltaic power stations' thermal infrared imagery", Table 1 (delta_1..delta_4) and section 2.
@@ -113,7 +113,8 @@ def unflatten(cls: type, values: dict[str, Any], prefix: str = '') -> Any:
             kwargs[f.name] = unflatten(type(default), values, f'{name}.')
         elif name in values:
             value = values[name]
-            if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            is_int = isinstance(value, int) and not isinstance(value, bool)
+            if isinstance(default, float) and is_int:
                 value = float(value)
             if isinstance(default, tuple) and isinstance(value, list):
                 value = tuple(value)

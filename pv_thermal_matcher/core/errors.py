@@ -1,7 +1,7 @@
 """Domain exceptions of pv_thermal_matcher.
 
-Every error the library raises on purpose derives from :class:`PvThermalError`, so callers (the node,
-the bag processor) can catch the library's failures without catching programming errors.
+Every error the library raises on purpose derives from :class:`PvThermalError`, so callers (the
+node, the bag processor) can catch the library's failures without catching programming errors.
 """
 
 
@@ -18,7 +18,7 @@ class InputError(PvThermalError, ValueError):
 
 
 class GeometryError(PvThermalError):
-    """A geometric computation has no valid answer (ray parallel to the ground, behind camera ...)."""
+    """A geometric computation has no valid answer (a ray parallel to the ground ...)."""
 
 
 class BagError(PvThermalError):

@@ -3,8 +3,8 @@
 Conventions used everywhere in the package:
 
 * World frame: a local East-North-Up (ENU) frame in metres, tangent at an origin given in WGS84
-  (latitude, longitude, ellipsoidal height). Over a survey of a few kilometres the tangent frames at
-  the cameras differ from the origin's by less than 0.02 deg; that difference is ignored.
+  (latitude, longitude, ellipsoidal height). Over a survey of a few kilometres the tangent frames
+  at the cameras differ from the origin's by less than 0.02 deg; that difference is ignored.
 * Camera frame: REP-103 optical frame (x right, y down, z forward along the optical axis).
 * ``enu_from_optical`` (3x3) rotates optical-frame vectors into ENU; ``position_enu_m`` (3,) is the
   projection centre. A world point X projects as ``x_cam = enu_from_optical.T @ (X - position)``.
@@ -31,10 +31,10 @@ H20T_PIXEL_PITCH_UM = 12.2873
 
 @dataclass(frozen=True)
 class CameraIntrinsics:
-    """Pinhole intrinsics with optional OpenCV distortion (k1, k2, p1, p2[, k3]).
+    """Pinhole intrinsics with OpenCV (plumb_bob) distortion coefficients (k1, k2, p1, p2[, k3]).
 
-    The pipeline works on the images as they arrive; distortion, when given, is applied by
-    :meth:`distort` / removed by :meth:`undistort_points`. The simulator renders undistorted images.
+    The distortion coefficients are carried from camera_info to the exports; the simulator renders
+    undistorted images (all zeros).
     """
 
     width_px: int = H20T_WIDTH_PX
@@ -75,7 +75,7 @@ class CameraIntrinsics:
         return np.array([[-0.5, -0.5], [w, -0.5], [w, h], [-0.5, h]])
 
     def contains(self, uv_px: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
-        """Boolean mask (N,) of pixels (N, 2) inside the image, at least ``margin_px`` from the edge."""
+        """Mask (N,) of pixels (N, 2) inside the image, at least ``margin_px`` from its edge."""
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
         return ((uv[:, 0] >= -0.5 + margin_px) & (uv[:, 0] <= self.width_px - 0.5 - margin_px)
                 & (uv[:, 1] >= -0.5 + margin_px) & (uv[:, 1] <= self.height_px - 0.5 - margin_px))
@@ -217,7 +217,8 @@ def plane_homography(pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: Camer
         raise GeometryError(msg)
     r_ba = r_b.T @ r_a
     t_ba = r_b.T @ (pose_a.position_enu_m - pose_b.position_enu_m)
-    h = intrinsics_b.matrix @ (r_ba + np.outer(t_ba, n_a) / d_a) @ np.linalg.inv(intrinsics_a.matrix)
+    k_a_inv = np.linalg.inv(intrinsics_a.matrix)
+    h = intrinsics_b.matrix @ (r_ba + np.outer(t_ba, n_a) / d_a) @ k_a_inv
     return h / h[2, 2]
 
 
@@ -271,8 +272,11 @@ def quaternion_xyzw_from_matrix(r: np.ndarray) -> np.ndarray:
 
 def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
     """Angle of the rotation r_a^T r_b, degrees in [0, 180]."""
-    c = (np.trace(np.asarray(r_a).T @ np.asarray(r_b)) - 1.0) / 2.0
-    return math.degrees(math.acos(min(1.0, max(-1.0, c))))
+    r = np.asarray(r_a).T @ np.asarray(r_b)
+    # atan2 of sine and cosine stays accurate for tiny angles, where acos(trace) loses digits.
+    sin = 0.5 * math.hypot(r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1])
+    cos = 0.5 * (np.trace(r) - 1.0)
+    return math.degrees(math.atan2(sin, cos))
 
 
 def axis_angle_matrix(axis: np.ndarray, angle_rad: float) -> np.ndarray:
@@ -337,7 +341,7 @@ def dji_angles_from_enu_from_optical(enu_from_optical: np.ndarray) -> tuple[floa
 
 @dataclass(frozen=True)
 class EnuFrame:
-    """A local ENU frame tangent to the WGS84 ellipsoid at an origin (degrees, ellipsoidal metres)."""
+    """Local ENU frame tangent to the WGS84 ellipsoid at an origin (deg, ellipsoidal metres)."""
 
     latitude_deg: float
     longitude_deg: float
@@ -362,7 +366,7 @@ class EnuFrame:
         return np.stack([np.atleast_1d(e), np.atleast_1d(n), np.atleast_1d(u)], axis=1)
 
     def geodetic_from_enu(self, enu_m: np.ndarray) -> np.ndarray:
-        """Geodetic (N, 3): latitude_deg, longitude_deg, ellipsoidal altitude_m of ENU points (N, 3)."""
+        """Geodetic (N, 3): latitude_deg, longitude_deg, ellipsoidal altitude_m of ENU (N, 3)."""
         import pymap3d
 
         p = np.asarray(enu_m, dtype=np.float64).reshape(-1, 3)
