@@ -105,7 +105,8 @@ pkg_hash="$(hash_of "$ROOT/setup.py" "$ROOT/setup.cfg" "$ROOT/package.xml")"
 if ! stamp_ok pkg "$pkg_hash"; then
   say "installing pv_thermal_matcher (editable)"
   "$PY" -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation \
-    -e "$ROOT"
+    -e "$ROOT" > "$VENV/pip-editable.log" 2>&1 \
+    || { cat "$VENV/pip-editable.log" >&2; die "installing the package failed"; }
   stamp_write pkg "$pkg_hash"
 fi
 say "ready: $VENV"
