@@ -120,3 +120,59 @@ def unflatten(cls: type, values: dict[str, Any], prefix: str = '') -> Any:
                 value = tuple(value)
             kwargs[f.name] = value
     return cls(**kwargs)
+
+
+# --- sync (issue 6) ---
+
+
+@dataclass(frozen=True)
+class SyncConfig:
+    """Assembling frames: GNSS and attitude interpolated to each image stamp (core/sync.py).
+
+    Times are in seconds of message (header) time, not wall time, so a replayed or offline bag is
+    assembled exactly like the live stream.
+    """
+
+    gnss_tolerance_s: float = 0.5  # both bracketing fixes within this of the image (5-10 Hz GNSS)
+    attitude_tolerance_s: float = 0.1  # both bracketing attitudes within this (10-50 Hz)
+    max_wait_s: float = 2.0  # an image waits this long (newest stamp seen) for its GNSS/attitude
+    max_pending_images: int = 8  # images waiting for their GNSS/attitude; the oldest is dropped
+    use_fix_covariance: bool = True  # sigma from NavSatFix covariance when it is known
+    position_sigma_m: float = 2.0  # one-sigma east/north when the covariance is unknown or unused
+    position_sigma_up_m: float = 3.0  # one-sigma up when the covariance is unknown or unused
+    attitude_sigma_deg: float = 1.0  # one-sigma of the attitude prior (~0.3-1 deg gimbal IMU)
+    origin_mode: str = 'first_fix'  # ENU origin: the first accepted fix, or the fields below
+    origin_latitude_deg: float = 0.0  # used when origin_mode == 'configured'
+    origin_longitude_deg: float = 0.0
+    origin_altitude_m: float = 0.0  # ellipsoidal
+    require_camera_info: bool = False  # images wait for a camera_info instead of the defaults
+    # Intrinsics used until (or without) a camera_info: the DJI Zenmuse H20T thermal camera.
+    focal_length_mm: float = 13.5  # paper 3.1
+    pixel_pitch_um: float = 12.2873  # paper 3.1
+    width_px: int = 640
+    height_px: int = 512
+
+    def __post_init__(self) -> None:
+        check_range(self, 'gnss_tolerance_s', 0.0, 60.0, low_open=True)
+        check_range(self, 'attitude_tolerance_s', 0.0, 60.0, low_open=True)
+        check_range(self, 'max_wait_s', 0.0, 600.0)
+        check_range(self, 'max_pending_images', 1, 1000)
+        check_range(self, 'position_sigma_m', 0.0, 1000.0, low_open=True)
+        check_range(self, 'position_sigma_up_m', 0.0, 1000.0, low_open=True)
+        check_range(self, 'attitude_sigma_deg', 0.0, 180.0, low_open=True)
+        check_choice(self, 'origin_mode', ('first_fix', 'configured'))
+        check_range(self, 'origin_latitude_deg', -90.0, 90.0)
+        check_range(self, 'origin_longitude_deg', -180.0, 360.0)
+        check_range(self, 'origin_altitude_m', -1000.0, 100000.0)
+        check_range(self, 'focal_length_mm', 0.0, 1000.0, low_open=True)
+        check_range(self, 'pixel_pitch_um', 0.0, 1000.0, low_open=True)
+        check_range(self, 'width_px', 1, 16384)
+        check_range(self, 'height_px', 1, 16384)
+        for name in ('use_fix_covariance', 'require_camera_info'):
+            if not isinstance(getattr(self, name), bool):
+                msg = f'SyncConfig.{name} must be true or false, got {getattr(self, name)!r}'
+                raise ConfigError(msg)
+        if not isinstance(self.max_pending_images, int) or not isinstance(self.width_px, int) \
+                or not isinstance(self.height_px, int):
+            msg = 'SyncConfig.max_pending_images, width_px and height_px must be integers'
+            raise ConfigError(msg)
