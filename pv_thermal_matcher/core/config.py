@@ -176,3 +176,59 @@ class SyncConfig:
                 or not isinstance(self.height_px, int):
             msg = 'SyncConfig.max_pending_images, width_px and height_px must be integers'
             raise ConfigError(msg)
+
+
+# ----------------------------------------------------------------------------------------------
+# Smoother (issue 5): incremental aerial triangulation with GTSAM, see core/smoother.py
+
+
+@dataclass(frozen=True)
+class SmootherConfig:
+    """Incremental aerial triangulation: per image resection, a bounded local window adjustment
+    and a global Levenberg-Marquardt refinement at the end (core/smoother.py)."""
+
+    pixel_sigma_px: float = 1.0  # tie-point measurement sigma
+    cauchy_k_sigma: float = 2.0  # Cauchy kernel width in sigmas (held to 20 % outliers, platform)
+    gnss_sigma_scale: float = 1.0  # times the fix's sigma; GNSS error is correlated: keep >= 1
+    gnss_sigma_min_m: float = 0.5  # floor of the GNSS position sigma per axis
+    attitude_sigma_min_deg: float = 0.2  # floor of the attitude prior sigma
+    landmark_prior_sigma_m: float = 30.0  # weak prior on each tie point: no rank-deficient 2-views
+    min_triangulation_angle_deg: float = 1.5  # largest ray angle of a track to triangulate it
+    max_triangulation_error_px: float = 4.0  # reprojection gate of a new tie point (aligned views)
+    bootstrap_triangulation_error_px: float = 60.0  # the same when a view has only its prior pose
+    min_resection_points: int = 8  # 2D-3D matches for a resection (PnP RANSAC) of a new image
+    resection_ransac_px: float = 4.0  # PnP RANSAC inlier threshold
+    resection_max_offset_m: float = 15.0  # a resection farther than this from the prior is wrong
+    resection_max_rotation_deg: float = 15.0  # ... or rotated more than this from it
+    window_images: int = 3  # newest images adjusted together with all their tie points
+    window_max_iterations: int = 6  # LM iterations of a window
+    global_max_iterations: int = 40  # LM iterations of the global refinement
+    min_aligned_observations: int = 6  # tie observations for an image to count as aligned
+    post_adjustment_min_px: float = 1.5  # never reject residuals below this (pixel noise)
+    post_adjustment_max_rounds: int = 8  # iterations of the 3 x RMSE rejection (paper 2.2.3)
+    global_refinement: bool = True  # run the global LM in finish()
+
+    def __post_init__(self) -> None:
+        for name in ('pixel_sigma_px', 'cauchy_k_sigma', 'gnss_sigma_min_m',
+                     'attitude_sigma_min_deg', 'landmark_prior_sigma_m',
+                     'max_triangulation_error_px', 'bootstrap_triangulation_error_px',
+                     'resection_ransac_px', 'resection_max_offset_m',
+                     'resection_max_rotation_deg', 'post_adjustment_min_px'):
+            check_range(self, name, 0.0, low_open=True)
+        check_range(self, 'gnss_sigma_scale', 0.1, 100.0)
+        check_range(self, 'min_triangulation_angle_deg', 0.0, 45.0)
+        for name in ('min_resection_points', 'window_images', 'window_max_iterations',
+                     'global_max_iterations',
+                     'min_aligned_observations', 'post_adjustment_max_rounds'):
+            if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int):
+                msg = f'SmootherConfig.{name} must be an integer, got {getattr(self, name)!r}'
+                raise ConfigError(msg)
+        check_range(self, 'min_resection_points', 4, 10000)
+        check_range(self, 'window_images', 1, 1000)
+        check_range(self, 'window_max_iterations', 1, 1000)
+        check_range(self, 'global_max_iterations', 0, 10000)
+        check_range(self, 'min_aligned_observations', 1, 10000)
+        check_range(self, 'post_adjustment_max_rounds', 0, 100)
+        if not isinstance(self.global_refinement, bool):
+            msg = f'SmootherConfig.global_refinement must be a bool, got {self.global_refinement}'
+            raise ConfigError(msg)

@@ -1,0 +1,182 @@
+"""Synthetic tie points from known geometry: the smoother's test bed, independent of the frontend.
+
+A serpentine nadir survey over flat ground with panel rows (points 0-2.5 m above the ground),
+every ground point projected into every camera that sees it, as a frontend would deliver them:
+image by image, each track starting with the neighbour's observation when a second image sees its
+point, pixel noise, a fraction of wrong observations (whole-module shifts like the repetitive-grid
+mismatches and random ones), GNSS with a constant offset, a slowly wandering bias and white noise,
+attitude with noise. Used by test/core/test_smoother.py and bench/bench_triangulation.py.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from pv_thermal_matcher.core.geometry import (
+    CameraIntrinsics,
+    CameraPose,
+    axis_angle_matrix,
+    enu_from_optical_dji,
+)
+from pv_thermal_matcher.core.types import PosePrior, TieKind
+
+
+@dataclass(frozen=True)
+class SyntheticObservation:
+    """Duck-type twin of core.frontend.TrackObservation."""
+
+    track_id: int
+    kind: TieKind
+    stamp_ns: int
+    u_px: float
+    v_px: float
+
+
+@dataclass(frozen=True)
+class SyntheticImage:
+    stamp_ns: int
+    truth: CameraPose
+    prior: PosePrior
+    observations: tuple[SyntheticObservation, ...]
+
+
+@dataclass(frozen=True)
+class SyntheticSurvey:
+    intrinsics: CameraIntrinsics
+    images: tuple[SyntheticImage, ...]
+    landmarks_enu_m: np.ndarray  # (L, 3)
+    outlier_observations: int
+    total_observations: int
+
+
+def _flight_plan(strips: int, per_strip: int, altitude_m: float, intrinsics: CameraIntrinsics,
+                 front_overlap: float, side_overlap: float, turn_images: int
+                 ) -> list[tuple[np.ndarray, float]]:
+    """(position (3,), yaw_deg) per image: serpentine north/south strips with turning images."""
+    gsd = altitude_m / intrinsics.fx_px
+    along = intrinsics.height_px * gsd * (1.0 - front_overlap)
+    across = intrinsics.width_px * gsd * (1.0 - side_overlap)
+    plan: list[tuple[np.ndarray, float]] = []
+    for s in range(strips):
+        north = s % 2 == 0
+        ys = np.arange(per_strip) * along
+        if not north:
+            ys = ys[::-1]
+        for y in ys:
+            plan.append((np.array([s * across, y, altitude_m]), 0.0 if north else 180.0))
+        if s + 1 < strips:
+            # Turn on a half circle beyond the strip end towards the next strip.
+            y_end = ys[-1] + (along if north else -along)
+            for k in range(turn_images):
+                a = math.pi * (k + 1) / (turn_images + 1)
+                x = s * across + across / 2 * (1 - math.cos(a))
+                y = y_end + (1 if north else -1) * across / 2 * math.sin(a)
+                yaw = (0.0 if north else 180.0) + math.degrees(a) * (1 if north else -1)
+                plan.append((np.array([x, y, altitude_m]), yaw % 360.0))
+    return plan
+
+
+def _ou(rng: np.random.Generator, n: int, dt_s: float, tau_s: float, sigma: float) -> np.ndarray:
+    """Ornstein-Uhlenbeck samples (n, 3): a slowly wandering bias with stationary sigma."""
+    phi = math.exp(-dt_s / tau_s)
+    out = np.zeros((n, 3))
+    out[0] = rng.normal(0.0, sigma, 3)
+    for i in range(1, n):
+        out[i] = phi * out[i - 1] + rng.normal(0.0, sigma * math.sqrt(1 - phi * phi), 3)
+    return out
+
+
+def make_survey(*, strips: int = 4, per_strip: int = 25, altitude_m: float = 40.0,
+                front_overlap: float = 0.8, side_overlap: float = 0.7, turn_images: int = 2,
+                points_per_m2: float = 0.6, detect_probability: float = 0.7,
+                pixel_sigma_px: float = 0.5, outlier_fraction: float = 0.1,
+                gnss_offset_sigma_m: float = 1.5, gnss_wander_sigma_m: float = 0.3,
+                gnss_wander_tau_s: float = 120.0, gnss_noise_m: float = 0.05,
+                attitude_sigma_deg: float = 1.0, interval_s: float = 0.75,
+                seed: int = 0) -> SyntheticSurvey:
+    """A seeded synthetic survey; see the module docstring. Defaults: about 4 x 27 images."""
+    rng = np.random.default_rng(seed)
+    intr = CameraIntrinsics()
+    plan = _flight_plan(strips, per_strip, altitude_m, intr, front_overlap, side_overlap,
+                        turn_images)
+    n = len(plan)
+    truth = []
+    for pos, yaw in plan:
+        roll, pitch = rng.normal(0.0, 0.5, 2)  # gimbal jitter around nadir
+        truth.append(CameraPose(pos, enu_from_optical_dji(roll, -90.0 + pitch, yaw)))
+
+    # Ground points over the flown area; panel rows (every 6 m, 3 m deep) raise points to 1-2.5 m.
+    centres = np.array([p.position_enu_m for p in truth])
+    lo, hi = centres[:, :2].min(0) - 20.0, centres[:, :2].max(0) + 20.0
+    count = int(points_per_m2 * np.prod(hi - lo))
+    xy = rng.uniform(lo, hi, (count, 2))
+    on_panel = np.mod(xy[:, 1], 6.0) < 3.0
+    z = np.where(on_panel, 1.0 + 0.5 * np.mod(xy[:, 1], 6.0), 0.0) + rng.normal(0, 0.05, count)
+    landmarks = np.column_stack([xy, z])
+    kinds = np.where(on_panel, rng.integers(1, 3, count), 0)
+
+    offset = rng.normal(0.0, gnss_offset_sigma_m, 3)
+    wander = _ou(rng, n, interval_s, gnss_wander_tau_s, gnss_wander_sigma_m)
+    stamps = [1_700_000_000_000_000_000 + int(i * interval_s * 1e9) for i in range(n)]
+
+    # landmark -> (stamp, u, v, is_outlier) of a sighting whose track has not started yet
+    last_seen: dict[int, tuple[int, float, float, bool]] = {}
+    started: set[int] = set()
+    images, outliers = [], 0
+    for i, pose in enumerate(truth):
+        uv, depth = pose.project(landmarks, intr)
+        vis = np.flatnonzero(intr.contains(uv, 2.0) & (depth > 0)
+                             & (rng.random(count) < detect_probability))
+        obs: list[SyntheticObservation] = []
+        for j in map(int, vis):
+            u, v = uv[j] + rng.normal(0.0, pixel_sigma_px, 2)
+            wrong = bool(rng.random() < outlier_fraction)
+            if wrong:
+                # Repetitive-texture mismatch: a whole-module shift (~1-2 m on the ground).
+                shift = rng.choice([-1.0, 1.0], 2) * rng.uniform(20.0, 60.0, 2)
+                u, v = u + shift[0], v + shift[1]
+            kind = TieKind(int(kinds[j]))
+            if j not in started and j not in last_seen:
+                last_seen[j] = (stamps[i], float(u), float(v), wrong)
+                continue
+            if j not in started:
+                s0, u0, v0, wrong0 = last_seen.pop(j)
+                obs.append(SyntheticObservation(j, kind, s0, u0, v0))
+                outliers += wrong0
+                started.add(j)
+            obs.append(SyntheticObservation(j, kind, stamps[i], float(u), float(v)))
+            outliers += wrong
+        gnss = pose.position_enu_m + offset + wander[i] + rng.normal(0.0, gnss_noise_m, 3)
+        tilt = axis_angle_matrix(rng.normal(size=3), math.radians(attitude_sigma_deg)
+                                 * abs(rng.normal()))
+        prior = PosePrior(CameraPose(gnss, tilt @ pose.enu_from_optical),
+                          np.array([2.0, 2.0, 3.0]), attitude_sigma_deg)
+        images.append(SyntheticImage(stamps[i], pose, prior, tuple(obs)))
+    total = sum(len(im.observations) for im in images)
+    return SyntheticSurvey(intr, tuple(images), landmarks, outliers, total)
+
+
+def similarity_errors(estimated_m: np.ndarray, truth_m: np.ndarray,
+                      est_rot: list[np.ndarray], true_rot: list[np.ndarray]
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis position RMSE (3,) after a best-fit similarity (Umeyama) and rotation errors (N,)
+    in degrees after its rotation."""
+    a, b = np.asarray(estimated_m), np.asarray(truth_m)
+    ma, mb = a.mean(0), b.mean(0)
+    cov = (b - mb).T @ (a - ma) / len(a)
+    u, d, vt = np.linalg.svd(cov)
+    s = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        s[2, 2] = -1
+    rot = u @ s @ vt
+    scale = np.trace(np.diag(d) @ s) / ((a - ma) ** 2).sum() * len(a)
+    aligned = (scale * (rot @ (a - ma).T)).T + mb
+    rmse = np.sqrt(((aligned - b) ** 2).mean(0))
+    rot_err = []
+    for re, rt in zip(est_rot, true_rot):
+        c = (np.trace((rot @ re).T @ rt) - 1) / 2
+        rot_err.append(math.degrees(math.acos(min(1.0, max(-1.0, c)))))
+    return rmse, np.array(rot_err)

@@ -1,0 +1,585 @@
+"""Incremental aerial triangulation with GTSAM: the package's only GTSAM user.
+
+Design (bounded cost per image, accuracy of a batch adjustment at the end):
+
+1. Resection: a new image's tie observations of already triangulated tracks give its pose by PnP
+   RANSAC (OpenCV), checked against its GNSS/attitude prior. Robust kernels need a good start;
+   the raw prior is metres and degrees off (platform notes).
+2. Triangulation of the tracks the image starts or extends (linear, all posed views, cheirality,
+   ray angle and reprojection gates).
+3. A local window adjustment (Levenberg-Marquardt, Cauchy kernel): the newest images plus the
+   older ones sharing the most tracks with them are variables, the tie points of the newest
+   images are variables, and every other image observing those tie points enters as a fixed
+   camera (``TriangulationFactor``). The window is bounded, so an update costs the same at image
+   50 and at image 3000, unlike plain ISAM2 over everything (seconds per update by image 500)
+   or a fixed-lag smoother that marginalises landmarks (dense fill-in, 8 GB).
+4. The paper's post-adjustment criterion (2.2.3) after every adjustment: observations whose
+   residual exceeds 3 x RMSE against the adjusted solution are rejected (iterated, as the RMSE
+   shrinks once gross errors are out), counted, and their tie points updated.
+5. ``refine()``: a global batch LM over all images and tie points from the incremental
+   solution, then the same rejection and a final solve: the accuracy of batch LM on the same
+   tie points, because it is batch LM.
+
+GNSS enters as ``GPSFactor`` (translation in the world frame; ``PriorFactorPose3`` would put the
+sigma in the body frame) and attitude as ``PoseRotationPrior3D``. Every tie point has a weak
+prior so a two-view point can never make the system singular; a singular system that still
+happens is isolated to the variable GTSAM names, which is dropped and counted.
+
+Pixels are OpenCV convention; observations with distortion are undistorted once on arrival.
+The camera pose is GTSAM's ``Pose3(enu_from_optical, position)``: GTSAM cameras use the same
+optical axes (x right, y down, z forward).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import cv2
+import gtsam
+import numpy as np
+
+from .config import CriteriaConfig, SmootherConfig
+from .errors import InputError
+from .geometry import CameraIntrinsics, CameraPose, rotation_angle_deg
+from .types import CameraEstimate, Observation, PosePrior, TieKind, TiePoint
+
+X = gtsam.symbol_shorthand.X  # camera pose of image index i
+L = gtsam.symbol_shorthand.L  # tie point of track id j
+
+_SYMBOL_RE = re.compile(r'Symbol: ([a-zA-Z])(\d+)')
+
+
+class TrackObservationLike(Protocol):
+    """What the smoother needs of a frontend observation (core.frontend.TrackObservation)."""
+
+    track_id: int
+    kind: TieKind
+    stamp_ns: int
+    u_px: float
+    v_px: float
+
+
+@dataclass
+class SmootherUpdate:
+    """What one call changed: counts for FrameStats and the ids to publish."""
+
+    aligned: bool = False
+    resected: bool = False
+    rejected_post_adjustment: int = 0
+    dropped_observations: int = 0  # unknown image, duplicate, degenerate tie point
+    degenerate: int = 0  # variables isolated after IndeterminantLinearSystem / failed solves
+    cameras: tuple[int, ...] = ()  # image stamps whose pose changed
+    tracks: tuple[int, ...] = ()  # track ids created or updated
+    rejected_by_stamp: dict[int, int] = field(default_factory=dict)
+    time_ms: float = 0.0
+
+
+class _Camera:
+    __slots__ = ('stamp_ns', 'prior', 'intrinsics', 'cal', 'pose', 'aligned', 'tracks')
+
+    def __init__(self, stamp_ns: int, prior: PosePrior, intrinsics: CameraIntrinsics,
+                 cal: gtsam.Cal3_S2) -> None:
+        self.stamp_ns = stamp_ns
+        self.prior = prior
+        self.intrinsics = intrinsics
+        self.cal = cal
+        self.pose = _pose3(prior.pose)
+        self.aligned = False
+        self.tracks: list[int] = []
+
+
+class _Track:
+    __slots__ = ('kind', 'cams', 'uv', 'raw', 'active', 'point')
+
+    def __init__(self, kind: TieKind) -> None:
+        self.kind = kind
+        self.cams: list[int] = []
+        self.uv: list[tuple[float, float]] = []  # undistorted pixels (adjustment)
+        self.raw: list[tuple[float, float]] = []  # pixels as observed (export)
+        self.active: list[bool] = []
+        self.point: np.ndarray | None = None
+
+    def active_cams(self) -> list[int]:
+        return [c for c, a in zip(self.cams, self.active) if a]
+
+
+def _pose3(pose: CameraPose) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3(pose.enu_from_optical), pose.position_enu_m)
+
+
+def _camera_pose(pose: gtsam.Pose3) -> CameraPose:
+    return CameraPose(pose.translation(), pose.rotation().matrix())
+
+
+def _project(rotations: np.ndarray, centres: np.ndarray, cal: np.ndarray,
+             points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 2) and depths (N,) of points (N, 3) in cameras (N, 3, 3), (N, 3); cal (N, 4)
+    holds fx, fy, cx, cy."""
+    x_cam = np.einsum('nji,nj->ni', rotations, points - centres)
+    depth = x_cam[:, 2]
+    with np.errstate(divide='ignore', invalid='ignore'):
+        u = cal[:, 0] * x_cam[:, 0] / depth + cal[:, 2]
+        v = cal[:, 1] * x_cam[:, 1] / depth + cal[:, 3]
+    return np.stack([u, v], axis=1), depth
+
+
+def post_adjustment_inliers(residuals_px: np.ndarray, *, factor: float, min_px: float,
+                            max_rounds: int) -> np.ndarray:
+    """The paper's 2.2.3 criterion: boolean mask (N,) of residual norms (N,) in pixels that stay.
+
+    Residuals above ``factor`` x RMSE are rejected; the RMSE is recomputed over the remaining ones
+    until nothing more goes (a gross error inflates the first RMSE). Residuals below ``min_px``
+    always stay: they are pixel noise, whatever the RMSE.
+    """
+    keep = np.isfinite(residuals_px)
+    for _ in range(max_rounds):
+        if not keep.any():
+            break
+        rmse = math.sqrt(float(np.mean(residuals_px[keep] ** 2)))
+        new = keep & ((residuals_px <= factor * rmse) | (residuals_px <= min_px))
+        if new.sum() == keep.sum():
+            break
+        keep = new
+    return keep
+
+
+class Smoother:
+    """Incremental aerial triangulation of images with GNSS/attitude priors and tie tracks."""
+
+    def __init__(self, config: SmootherConfig = SmootherConfig(), *,
+                 post_adjustment_rmse_factor: float =
+                 CriteriaConfig().post_adjustment_rmse_factor) -> None:
+        self.config = config
+        self.rmse_factor = post_adjustment_rmse_factor
+        self._cams: list[_Camera] = []
+        self._index: dict[int, int] = {}
+        self._tracks: dict[int, _Track] = {}
+        self._cals: dict[CameraIntrinsics, gtsam.Cal3_S2] = {}
+        sigma = config.pixel_sigma_px
+        self._pixel_noise = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Cauchy.Create(config.cauchy_k_sigma),
+            gtsam.noiseModel.Isotropic.Sigma(2, sigma))
+        # Graduated start when an image has only its prior: a wide kernel first.
+        self._pixel_noise_wide = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Cauchy.Create(config.cauchy_k_sigma * 10.0),
+            gtsam.noiseModel.Isotropic.Sigma(2, sigma))
+        self._landmark_noise = gtsam.noiseModel.Isotropic.Sigma(3, config.landmark_prior_sigma_m)
+
+    # ------------------------------------------------------------------------------------------
+    # Queries
+
+    @property
+    def image_count(self) -> int:
+        return len(self._cams)
+
+    @property
+    def track_count(self) -> int:
+        return len(self._tracks)
+
+    def camera_estimates(self, stamps_ns: Iterable[int] | None = None
+                         ) -> tuple[CameraEstimate, ...]:
+        """Current pose of the given images (all when None), in arrival order."""
+        idx = range(len(self._cams)) if stamps_ns is None else \
+            sorted(self._index[s] for s in stamps_ns if s in self._index)
+        return tuple(CameraEstimate(self._cams[i].stamp_ns, _camera_pose(self._cams[i].pose),
+                                    self._cams[i].aligned) for i in idx)
+
+    def tie_points(self, track_ids: Iterable[int] | None = None, *,
+                   active_only: bool = True) -> tuple[TiePoint, ...]:
+        """Tracks with their active observations (raw pixels) and adjusted positions."""
+        ids = self._tracks.keys() if track_ids is None else track_ids
+        out = []
+        for tid in ids:
+            t = self._tracks.get(tid)
+            if t is None:
+                continue
+            keep = [k for k, a in enumerate(t.active) if a or not active_only]
+            if not keep:
+                continue
+            obs = tuple(Observation(self._cams[t.cams[k]].stamp_ns, *t.raw[k]) for k in keep)
+            rms = float('nan')
+            if t.point is not None:
+                res = self._residuals(tid, [k for k, a in enumerate(t.active) if a])
+                rms = float(np.sqrt(np.mean(res ** 2))) if len(res) else float('nan')
+            out.append(TiePoint(tid, t.kind, obs, None if t.point is None else t.point.copy(),
+                                rms))
+        return tuple(out)
+
+    def observation_counts(self) -> tuple[int, int]:
+        """(all observations received, observations in use: active, on a triangulated point)."""
+        total = used = 0
+        for t in self._tracks.values():
+            total += len(t.cams)
+            if t.point is not None:
+                used += sum(t.active)
+        return total, used
+
+    def ground_height_m(self, recent_images: int = 5) -> float | None:
+        """Median height of the tie points seen by the newest images (None before any)."""
+        heights = [self._tracks[tid].point[2] for c in self._cams[-recent_images:]
+                   for tid in c.tracks if self._tracks[tid].point is not None]
+        return float(np.median(heights)) if heights else None
+
+    # ------------------------------------------------------------------------------------------
+    # Incremental update
+
+    def add_image(self, stamp_ns: int, prior: PosePrior, intrinsics: CameraIntrinsics,
+                  observations: Iterable[TrackObservationLike]) -> SmootherUpdate:
+        """Insert one image with its prior and the observations the frontend produced for it.
+
+        Observations may belong to earlier images (a new track's first observation in a
+        neighbour). Raises InputError for a repeated stamp; everything else degenerate is
+        dropped and counted in the returned update.
+        """
+        t0 = time.perf_counter()
+        if stamp_ns in self._index:
+            msg = f'image stamp {stamp_ns} was already added to the smoother'
+            raise InputError(msg)
+        up = SmootherUpdate()
+        cal = self._cals.get(intrinsics)
+        if cal is None:
+            cal = gtsam.Cal3_S2(intrinsics.fx_px, intrinsics.fy_px, 0.0, intrinsics.cx_px,
+                                intrinsics.cy_px)
+            self._cals[intrinsics] = cal
+        new = len(self._cams)
+        self._cams.append(_Camera(stamp_ns, prior, intrinsics, cal))
+        self._index[stamp_ns] = new
+        touched = self._attach(observations, up)
+        up.resected = self._resect(new)
+        created = self._triangulate(touched, up)
+        self._window(new, up, wide=not up.resected)
+        up.tracks = tuple(sorted(touched | created))
+        up.aligned = self._cams[new].aligned
+        up.time_ms = (time.perf_counter() - t0) * 1e3
+        return up
+
+    def _attach(self, observations: Iterable[TrackObservationLike], up: SmootherUpdate
+                ) -> set[int]:
+        by_cam: dict[int, list[TrackObservationLike]] = {}
+        for ob in observations:
+            ci = self._index.get(int(ob.stamp_ns))
+            if ci is None or not (math.isfinite(ob.u_px) and math.isfinite(ob.v_px)):
+                up.dropped_observations += 1
+                continue
+            by_cam.setdefault(ci, []).append(ob)
+        touched: set[int] = set()
+        for ci, obs in by_cam.items():
+            cam = self._cams[ci]
+            raw = np.array([[o.u_px, o.v_px] for o in obs], dtype=np.float64)
+            uv = raw
+            if cam.intrinsics.distortion:
+                k = cam.intrinsics.matrix
+                uv = cv2.undistortPoints(raw.reshape(-1, 1, 2), k,
+                                         np.asarray(cam.intrinsics.distortion), P=k).reshape(-1, 2)
+            for o, r, u in zip(obs, raw, uv):
+                tid = int(o.track_id)
+                t = self._tracks.get(tid)
+                if t is None:
+                    t = self._tracks[tid] = _Track(TieKind(int(o.kind)))
+                if ci in t.cams:
+                    up.dropped_observations += 1
+                    continue
+                t.cams.append(ci)
+                t.uv.append((float(u[0]), float(u[1])))
+                t.raw.append((float(r[0]), float(r[1])))
+                t.active.append(True)
+                cam.tracks.append(tid)
+                touched.add(tid)
+        return touched
+
+    def _resect(self, ci: int) -> bool:
+        """PnP RANSAC of image ci from its triangulated tracks; sets its pose when plausible."""
+        cfg, cam = self.config, self._cams[ci]
+        pts, uvs = [], []
+        for tid in cam.tracks:
+            t = self._tracks[tid]
+            if t.point is None:
+                continue
+            k = t.cams.index(ci)
+            if t.active[k]:
+                pts.append(t.point)
+                uvs.append(t.uv[k])
+        if len(pts) < cfg.min_resection_points:
+            return False
+        obj = np.array(pts, dtype=np.float64)
+        img = np.array(uvs, dtype=np.float64)
+        k_mat = cam.intrinsics.matrix
+        try:
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                obj, img, k_mat, None, iterationsCount=200,
+                reprojectionError=cfg.resection_ransac_px, confidence=0.999,
+                flags=cv2.SOLVEPNP_SQPNP)
+        except cv2.error:
+            return False
+        if not ok or inliers is None or len(inliers) < cfg.min_resection_points:
+            return False
+        inl = inliers.reshape(-1)
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], k_mat, None, rvec, tvec)
+        cam_from_world = cv2.Rodrigues(rvec)[0]
+        r = cam_from_world.T
+        c = -r @ tvec.reshape(3)
+        prior = cam.prior.pose
+        if (np.linalg.norm(c - prior.position_enu_m) > cfg.resection_max_offset_m
+                or rotation_angle_deg(r, prior.enu_from_optical) > cfg.resection_max_rotation_deg):
+            return False
+        cam.pose = gtsam.Pose3(gtsam.Rot3(r), c)
+        return True
+
+    def _triangulate(self, track_ids: Iterable[int], up: SmootherUpdate) -> set[int]:
+        """Linear triangulation of tracks without a point; returns the ids that got one."""
+        cfg = self.config
+        created: set[int] = set()
+        for tid in track_ids:
+            t = self._tracks[tid]
+            if t.point is not None:
+                continue
+            ks = [k for k, a in enumerate(t.active) if a]
+            while len(ks) >= 2:
+                point, err, worst = self._dlt(t, ks)
+                if point is None:
+                    break
+                loose = any(not self._cams[t.cams[k]].aligned for k in ks)
+                gate = cfg.bootstrap_triangulation_error_px if loose \
+                    else cfg.max_triangulation_error_px
+                if err <= gate:
+                    t.point = point
+                    created.add(tid)
+                    break
+                if len(ks) <= 2:
+                    break
+                ks.remove(worst)  # one wrong observation spoils a track: drop the worst
+        return created
+
+    def _dlt(self, t: _Track, ks: list[int]) -> tuple[np.ndarray | None, float, int]:
+        """Point (3,), max reprojection error (px) and the worst observation index, or None."""
+        rows = []
+        centres, dirs = [], []
+        for k in ks:
+            cam = self._cams[t.cams[k]]
+            r = cam.pose.rotation().matrix()
+            c = cam.pose.translation()
+            u, v = t.uv[k]
+            d = r @ np.array([(u - cam.intrinsics.cx_px) / cam.intrinsics.fx_px,
+                              (v - cam.intrinsics.cy_px) / cam.intrinsics.fy_px, 1.0])
+            d /= np.linalg.norm(d)
+            centres.append(c)
+            dirs.append(d)
+            # Midpoint-style least squares: (I - d d^T)(X - c) = 0 for every ray.
+            rows.append(np.eye(3) - np.outer(d, d))
+        a = np.sum(rows, axis=0)
+        b = np.sum([m @ c for m, c in zip(rows, centres)], axis=0)
+        dirs_a = np.array(dirs)
+        cosines = dirs_a @ dirs_a.T
+        angle = math.degrees(math.acos(min(1.0, float(cosines.min()))))
+        if angle < self.config.min_triangulation_angle_deg:
+            return None, math.inf, -1
+        try:
+            point = np.linalg.solve(a, b)
+        except np.linalg.LinAlgError:
+            return None, math.inf, -1
+        res = self._residuals_at(t, ks, point)
+        if not np.all(np.isfinite(res)):
+            return None, math.inf, -1
+        worst = int(np.argmax(res))
+        return point, float(res[worst]), ks[worst]
+
+    def _residuals_at(self, t: _Track, ks: list[int], point: np.ndarray) -> np.ndarray:
+        cams = [self._cams[t.cams[k]] for k in ks]
+        rot = np.array([c.pose.rotation().matrix() for c in cams])
+        cen = np.array([c.pose.translation() for c in cams])
+        cal = np.array([[c.intrinsics.fx_px, c.intrinsics.fy_px, c.intrinsics.cx_px,
+                         c.intrinsics.cy_px] for c in cams])
+        uv, depth = _project(rot, cen, cal, np.repeat(point[None], len(ks), 0))
+        res = np.linalg.norm(uv - np.array([t.uv[k] for k in ks]), axis=1)
+        res[~(depth > 0)] = np.inf
+        return res
+
+    def _residuals(self, tid: int, ks: list[int]) -> np.ndarray:
+        t = self._tracks[tid]
+        return self._residuals_at(t, ks, t.point) if ks else np.zeros(0)
+
+    # ------------------------------------------------------------------------------------------
+    # Adjustments
+
+    def _window(self, new: int, up: SmootherUpdate, *, wide: bool) -> None:
+        """Adjust the newest images with all their tie points; every older image observing those
+        tie points is a fixed camera, so the window is a conditional estimate given the past
+        (no double counting, no free image missing most of its observations)."""
+        n = len(self._cams)
+        free = list(range(max(0, n - self.config.window_images), n))
+        tids = sorted({tid for ci in free for tid in self._cams[ci].tracks
+                       if self._tracks[tid].point is not None})
+        self._solve(free, tids, up, wide=wide, max_iterations=self.config.window_max_iterations)
+
+    def refine(self) -> SmootherUpdate:
+        """Global batch LM over every image and tie point, from the incremental solution, with
+        the post-adjustment rejection; ``rejected_by_stamp`` tells which images lost what."""
+        t0 = time.perf_counter()
+        up = SmootherUpdate()
+        # The window rejections were made against partial solutions: judge every observation
+        # again against the global one (the Cauchy kernel carries the start).
+        for t in self._tracks.values():
+            t.active = [True] * len(t.cams)
+        # Tracks that could not be triangulated early may have enough aligned views now.
+        self._triangulate([tid for tid, t in self._tracks.items() if t.point is None], up)
+        tids = sorted(tid for tid, t in self._tracks.items() if t.point is not None)
+        free = sorted({ci for tid in tids for ci in self._tracks[tid].active_cams()})
+        self._solve(free, tids, up, wide=False, max_iterations=self.config.global_max_iterations)
+        up.time_ms = (time.perf_counter() - t0) * 1e3
+        return up
+
+    def _build(self, free: list[int], tids: list[int], *, wide: bool
+               ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[tuple[int, int]]]:
+        cfg = self.config
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        free_set = set(free)
+        for ci in free:
+            cam = self._cams[ci]
+            values.insert(X(ci), cam.pose)
+            sig = np.maximum(cam.prior.position_sigma_m * cfg.gnss_sigma_scale,
+                             cfg.gnss_sigma_min_m)
+            graph.add(gtsam.GPSFactor(X(ci), cam.prior.pose.position_enu_m,
+                                      gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            rot_sig = math.radians(max(cam.prior.attitude_sigma_deg, cfg.attitude_sigma_min_deg))
+            graph.add(gtsam.PoseRotationPrior3D(X(ci), gtsam.Rot3(cam.prior.pose.enu_from_optical),
+                                                gtsam.noiseModel.Isotropic.Sigma(3, rot_sig)))
+        noise = self._pixel_noise_wide if wide else self._pixel_noise
+        fixed: dict[int, gtsam.PinholeCameraCal3_S2] = {}
+        used: list[tuple[int, int]] = []  # (track id, observation index) per projection
+        for tid in tids:
+            t = self._tracks[tid]
+            obs = [(k, ci) for k, (ci, a) in enumerate(zip(t.cams, t.active))
+                   if a and (ci in free_set or self._cams[ci].aligned)]
+            if len(obs) < 2:
+                continue
+            values.insert(L(tid), t.point)
+            graph.add(gtsam.PriorFactorPoint3(L(tid), t.point, self._landmark_noise))
+            for k, ci in obs:
+                if ci in free_set:
+                    graph.add(gtsam.GenericProjectionFactorCal3_S2(
+                        np.array(t.uv[k]), noise, X(ci), L(tid), self._cams[ci].cal))
+                else:
+                    cam = fixed.get(ci)
+                    if cam is None:
+                        cam = fixed[ci] = gtsam.PinholeCameraCal3_S2(self._cams[ci].pose,
+                                                                     self._cams[ci].cal)
+                    graph.add(gtsam.TriangulationFactorCal3_S2(cam, np.array(t.uv[k]), noise,
+                                                               L(tid)))
+                used.append((tid, k))
+        return graph, values, used
+
+    def _optimize(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
+                  max_iterations: int) -> tuple[gtsam.Values | None, list[tuple[int, int]]]:
+        """LM on the window; variables GTSAM reports as indeterminant are dropped and retried."""
+        free, tids = list(free), list(tids)
+        for _ in range(8):
+            graph, values, used = self._build(free, tids, wide=wide)
+            if not used:
+                return None, []
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(max_iterations)
+            params.setRelativeErrorTol(1e-4)
+            params.setAbsoluteErrorTol(1e-6)
+            try:
+                result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+                return result, used
+            except RuntimeError as exc:
+                m = _SYMBOL_RE.search(str(exc))
+                if m is None:
+                    up.degenerate += 1
+                    return None, []
+                up.degenerate += 1
+                key = int(m.group(2))
+                if m.group(1) == 'l':
+                    self._tracks[key].point = None
+                    tids = [t for t in tids if t != key]
+                else:
+                    free = [c for c in free if c != key]
+        return None, []
+
+    def _solve(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
+               max_iterations: int) -> None:
+        result, used = self._optimize(free, tids, up, wide=wide, max_iterations=max_iterations)
+        if result is None:
+            self._update_aligned(free)
+            return
+        if wide:
+            # Graduated kernel: from the wide solution, again with the real one.
+            self._write_back(result, free, used)
+            result, used = self._optimize(free, tids, up, wide=False,
+                                          max_iterations=max_iterations)
+            if result is None:
+                self._update_aligned(free)
+                return
+        self._write_back(result, free, used)
+        rejected = self._reject(used, up)
+        if rejected:
+            # Tie points lost observations: solve once more without them (tie points updated).
+            result, used = self._optimize(free, tids, up, wide=False,
+                                          max_iterations=max(2, max_iterations // 2))
+            if result is not None:
+                self._write_back(result, free, used)
+        self._update_aligned(free)
+        up.cameras = tuple(sorted(set(up.cameras) | {self._cams[c].stamp_ns for c in free}))
+
+    def _write_back(self, result: gtsam.Values, free: list[int],
+                    used: list[tuple[int, int]]) -> None:
+        for ci in free:
+            if result.exists(X(ci)):
+                self._cams[ci].pose = result.atPose3(X(ci))
+        for tid in {tid for tid, _ in used}:
+            if result.exists(L(tid)):
+                self._tracks[tid].point = result.atPoint3(L(tid))
+
+    def _reject(self, used: list[tuple[int, int]], up: SmootherUpdate) -> int:
+        """Post-adjustment criterion on the observations of the last solve; returns the count."""
+        cams = [self._cams[self._tracks[tid].cams[k]] for tid, k in used]
+        rot = np.array([c.pose.rotation().matrix() for c in cams])
+        cen = np.array([c.pose.translation() for c in cams])
+        cal = np.array([[c.intrinsics.fx_px, c.intrinsics.fy_px, c.intrinsics.cx_px,
+                         c.intrinsics.cy_px] for c in cams])
+        pts = np.array([self._tracks[tid].point for tid, _ in used])
+        meas = np.array([self._tracks[tid].uv[k] for tid, k in used])
+        uv, depth = _project(rot, cen, cal, pts)
+        res = np.linalg.norm(uv - meas, axis=1)
+        res[~(depth > 0)] = np.inf
+        cfg = self.config
+        keep = post_adjustment_inliers(res, factor=self.rmse_factor,
+                                       min_px=cfg.post_adjustment_min_px,
+                                       max_rounds=cfg.post_adjustment_max_rounds)
+        count = 0
+        for (tid, k), ok in zip(used, keep):
+            if ok:
+                continue
+            t = self._tracks[tid]
+            t.active[k] = False
+            stamp = self._cams[t.cams[k]].stamp_ns
+            up.rejected_by_stamp[stamp] = up.rejected_by_stamp.get(stamp, 0) + 1
+            count += 1
+            if sum(t.active) < 2:
+                t.point = None
+        up.rejected_post_adjustment += count
+        return count
+
+    def _update_aligned(self, cams: Iterable[int]) -> None:
+        """An image is aligned with enough active observations on adjusted tie points;
+        otherwise it keeps its prior pose."""
+        need = self.config.min_aligned_observations
+        for ci in cams:
+            cam = self._cams[ci]
+            count = 0
+            for tid in cam.tracks:
+                t = self._tracks[tid]
+                if t.point is not None and t.active[t.cams.index(ci)]:
+                    count += 1
+                    if count >= need:
+                        break
+            cam.aligned = count >= need
+            if not cam.aligned:
+                cam.pose = _pose3(cam.prior.pose)
