@@ -1,0 +1,211 @@
+"""Serpentine survey flight plan and the true, continuous camera trajectory.
+
+The drone flies ``strips`` parallel strips at ``altitude_m`` above the ground (ENU up = 0), taking
+an image every ``capture_interval_s``; the spacing along a strip and between strips follows from
+the footprint at that altitude and the front/side overlap (the image's up direction points along
+the heading, so the image height is along track). Each strip flies the opposite heading of the
+previous one (the paper's 180 deg rotation between strips); between strips the drone turns on a
+half circle and takes ``turn_images`` images on it with changing yaw (the paper's strip-end
+images).
+
+The true trajectory is continuous in time: positions and yaw interpolate linearly between the
+capture knots, plus smooth Gauss-Markov wander (path, altitude) and gimbal jitter (roll, pitch,
+yaw). :meth:`Trajectory.poses_at` evaluates it at any stamp, so image poses and the sensor streams
+(on their own clocks) come from the same motion.
+
+Public API: :class:`FlightConfig`, :class:`FlightPlan` (``plan_flight(config, intrinsics, seed)``),
+:class:`Trajectory`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core.config import check_range
+from ..core.geometry import CameraIntrinsics, CameraPose, enu_from_optical_dji
+
+#: Default start of the survey: 2026-06-15 03:00:00 UTC (11:00 local in Guangzhou), integer ns.
+DEFAULT_START_NS = 1_781_492_400_000_000_000
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    """A serpentine survey flight."""
+
+    strips: int = 4
+    images_per_strip: int = 12  # straight-flight images per strip (turn images come on top)
+    altitude_m: float = 40.0  # above ground; H20T: ~3.6 cm GSD at 40 m
+    front_overlap: float = 0.8
+    side_overlap: float = 0.7
+    heading_deg: float = 0.0  # first strip's heading, clockwise from north (0: across E-W rows)
+    capture_interval_s: float = 1.0  # speed = along-track spacing / interval
+    turn_images: int = 2  # images on each strip-end turn
+    centre_en_m: tuple[float, float] = (0.0, 0.0)
+    start_ns: int = DEFAULT_START_NS
+    stamp_jitter_s: float = 0.008  # trigger jitter (one sigma)
+    path_wander_m: float = 0.4  # horizontal deviation from the plan (one sigma), tau below
+    path_wander_tau_s: float = 6.0
+    altitude_wander_m: float = 0.25
+    gimbal_jitter_deg: float = 0.4  # roll/pitch (one sigma) around nadir
+    yaw_jitter_deg: float = 0.8
+    jitter_tau_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        check_range(self, 'strips', 1, 10000)
+        check_range(self, 'images_per_strip', 1, 100000)
+        check_range(self, 'altitude_m', 5.0, 1000.0)
+        check_range(self, 'front_overlap', 0.0, 0.95)
+        check_range(self, 'side_overlap', 0.0, 0.95)
+        check_range(self, 'heading_deg', -360.0, 360.0)
+        check_range(self, 'capture_interval_s', 0.05, 60.0)
+        check_range(self, 'turn_images', 0, 20)
+        check_range(self, 'start_ns', 0)
+        check_range(self, 'stamp_jitter_s', 0.0, 0.1)
+        for name in ('path_wander_m', 'altitude_wander_m', 'gimbal_jitter_deg', 'yaw_jitter_deg'):
+            check_range(self, name, 0.0, 20.0)
+        check_range(self, 'path_wander_tau_s', 0.1, 1e4)
+        check_range(self, 'jitter_tau_s', 0.05, 1e4)
+
+    @property
+    def n_images(self) -> int:
+        return self.strips * self.images_per_strip + (self.strips - 1) * self.turn_images
+
+
+def _gauss_markov(rng: np.random.Generator, n: int, dt_s: float, tau_s: float,
+                  sigma: float) -> np.ndarray:
+    """Stationary first-order Gauss-Markov sequence (n,) with std ``sigma``."""
+    phi = math.exp(-dt_s / tau_s)
+    out = np.empty(n)
+    out[0] = rng.normal(0.0, sigma)
+    w = rng.normal(0.0, sigma * math.sqrt(1.0 - phi * phi), n)
+    for i in range(1, n):
+        out[i] = phi * out[i - 1] + w[i]
+    return out
+
+
+class Trajectory:
+    """Continuous true camera motion: knots at the capture times plus smooth wander/jitter."""
+
+    _GRID_DT_S = 0.05  # perturbation grid (20 Hz); perturbations are linear between samples
+
+    def __init__(self, knot_ns: np.ndarray, knot_en_m: np.ndarray, knot_up_m: np.ndarray,
+                 knot_yaw_deg: np.ndarray, config: FlightConfig, rng: np.random.Generator) -> None:
+        self.knot_s = (knot_ns - knot_ns[0]) * 1e-9
+        self.t0_ns = int(knot_ns[0])
+        self.knot_en_m = knot_en_m
+        self.knot_up_m = knot_up_m
+        self.knot_yaw_deg = np.unwrap(np.radians(knot_yaw_deg))  # radians, unwrapped
+        span = self.knot_s[-1] + 20.0  # sensor streams run a little beyond the images
+        n = int(span / self._GRID_DT_S) + 3
+        self.grid_s = np.arange(n) * self._GRID_DT_S - 10.0
+        dt, c = self._GRID_DT_S, config
+        self.wander = np.stack([_gauss_markov(rng, n, dt, c.path_wander_tau_s, c.path_wander_m),
+                                _gauss_markov(rng, n, dt, c.path_wander_tau_s, c.path_wander_m),
+                                _gauss_markov(rng, n, dt, c.path_wander_tau_s,
+                                              c.altitude_wander_m)], axis=1)
+        self.jitter_deg = np.stack([
+            _gauss_markov(rng, n, dt, c.jitter_tau_s, c.gimbal_jitter_deg),
+            _gauss_markov(rng, n, dt, c.jitter_tau_s, c.gimbal_jitter_deg),
+            _gauss_markov(rng, n, dt, c.jitter_tau_s, c.yaw_jitter_deg)], axis=1)
+
+    def _interp(self, s: np.ndarray, values: np.ndarray) -> np.ndarray:
+        return np.stack([np.interp(s, self.grid_s, values[:, k]) for k in range(values.shape[1])],
+                        axis=1)
+
+    def poses_at(self, stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """True positions (N, 3) ENU m and enu_from_optical (N, 3, 3) at integer-ns stamps."""
+        s = (np.asarray(stamps_ns, dtype=np.int64).reshape(-1) - self.t0_ns) * 1e-9
+        pos = np.stack([np.interp(s, self.knot_s, self.knot_en_m[:, 0]),
+                        np.interp(s, self.knot_s, self.knot_en_m[:, 1]),
+                        np.interp(s, self.knot_s, self.knot_up_m)], axis=1)
+        pos += self._interp(s, self.wander)
+        yaw = np.degrees(np.interp(s, self.knot_s, self.knot_yaw_deg))
+        jit = self._interp(s, self.jitter_deg)
+        rot = np.stack([enu_from_optical_dji(r, -90.0 + p, y + dy)
+                        for r, p, y, dy in zip(jit[:, 0], jit[:, 1], yaw, jit[:, 2], strict=True)])
+        return pos, rot
+
+    def pose_at(self, stamp_ns: int) -> CameraPose:
+        pos, rot = self.poses_at(np.array([stamp_ns]))
+        return CameraPose(pos[0], rot[0])
+
+
+@dataclass(frozen=True)
+class FlightPlan:
+    """Image stamps (N,) int64 ns, their strip index (N,) (-1 on turns), nominal yaw (N,) deg,
+    the true trajectory, and the planned spacings."""
+
+    stamps_ns: np.ndarray
+    strip: np.ndarray
+    nominal_yaw_deg: np.ndarray
+    trajectory: Trajectory
+    along_spacing_m: float
+    strip_spacing_m: float
+    speed_m_s: float
+
+    @property
+    def is_turn(self) -> np.ndarray:
+        return self.strip < 0
+
+    def true_poses(self) -> list[CameraPose]:
+        pos, rot = self.trajectory.poses_at(self.stamps_ns)
+        return [CameraPose(p, r) for p, r in zip(pos, rot, strict=True)]
+
+    def coverage_en_m(self, intrinsics: CameraIntrinsics, altitude_m: float,
+                      margin_m: float = 20.0) -> tuple[float, float, float, float]:
+        """(east_min, north_min, east_max, north_max) the images can see, plus a margin."""
+        en = self.trajectory.knot_en_m
+        half = 0.5 * math.hypot(intrinsics.width_px / intrinsics.fx_px,
+                                intrinsics.height_px / intrinsics.fy_px) * altitude_m
+        lo = en.min(axis=0) - half - margin_m
+        hi = en.max(axis=0) + half + margin_m
+        return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+def plan_flight(config: FlightConfig, intrinsics: CameraIntrinsics, seed: int) -> FlightPlan:
+    """The serpentine plan and its true trajectory (seeded)."""
+    rng = np.random.default_rng([seed, 3])
+    along_fp = config.altitude_m * intrinsics.height_px / intrinsics.fy_px
+    across_fp = config.altitude_m * intrinsics.width_px / intrinsics.fx_px
+    spacing = (1.0 - config.front_overlap) * along_fp
+    strip_spacing = (1.0 - config.side_overlap) * across_fp
+    h = math.radians(config.heading_deg)
+    fwd = np.array([math.sin(h), math.cos(h)])
+    right = np.array([fwd[1], -fwd[0]])
+    centre = np.asarray(config.centre_en_m, dtype=np.float64)
+    m = config.images_per_strip
+    en, yaw, strip = [], [], []
+    for k in range(config.strips):
+        sign = 1.0 if k % 2 == 0 else -1.0
+        cross = (k - (config.strips - 1) / 2.0) * strip_spacing
+        for i in range(m):
+            along = sign * (i - (m - 1) / 2.0) * spacing
+            en.append(centre + along * fwd + cross * right)
+            yaw.append(config.heading_deg + (0.0 if sign > 0 else 180.0))
+            strip.append(k)
+        if k < config.strips - 1 and config.turn_images:
+            # half circle from this strip's end to the next strip's start, one spacing beyond
+            end = en[-1] + sign * spacing * fwd
+            mid = end + right * strip_spacing / 2.0
+            for j in range(1, config.turn_images + 1):
+                theta = math.pi * j / (config.turn_images + 1)
+                # start at angle pi (the current strip), sweep towards the next strip
+                p = mid + (strip_spacing / 2.0) * (-math.cos(theta) * right
+                                                   + math.sin(theta) * sign * fwd)
+                en.append(p)
+                # turning right (towards +right) increases yaw when flying +fwd
+                yaw.append(yaw[-1] + sign * 180.0 / (config.turn_images + 1))
+                strip.append(-1)
+    n = len(en)
+    interval_ns = config.capture_interval_s * 1e9
+    jitter = rng.normal(0.0, config.stamp_jitter_s * 1e9, n)
+    stamps = config.start_ns + np.round(np.arange(n) * interval_ns + jitter).astype(np.int64)
+    stamps = np.maximum.accumulate(stamps)
+    en_arr = np.array(en)
+    up = np.full(n, config.altitude_m)
+    traj = Trajectory(stamps, en_arr, up, np.array(yaw), config, rng)
+    return FlightPlan(stamps, np.array(strip), np.array(yaw) % 360.0, traj, spacing, strip_spacing,
+                      spacing / config.capture_interval_s)

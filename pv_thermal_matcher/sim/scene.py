@@ -1,0 +1,800 @@
+"""A PV station with known 3D geometry and a daytime surface-temperature model.
+
+Everything lives in the local ENU frame (metres); the bare ground is the plane up = 0, which is the
+scene's mean ground height. The station is laid out on a grid of blocks in a *site frame* rotated
+so that the rows run along its first axis (``row_azimuth_deg`` is the direction the tilted panels
+face, clockwise from north; 180 = south-facing rows that run east-west). Each block is one of:
+
+* ``pv``: an array of parallel rows. A row is a chain of *tables* (``modules_per_table`` modules
+  along the row, ``modules_up`` modules up the slope, portrait 1.0 x 1.7 m modules with 2 cm gaps
+  and aluminium frames). The tilted table surfaces are exact planes; module gaps, frames and cell
+  lines are rendered as pixel-footprint-weighted coverage, so they do not alias.
+* ``building``: a box with a flat roof (concrete or low-emissivity metal), optionally carrying a
+  dense rooftop array.
+* ``vegetation`` / ``soil``: open ground, with trees (spheres) scattered on vegetation.
+
+Roads (service tracks on every block border, wider concrete roads every few blocks), textured grass
+and soil, and cool panel shadows (a shadow ray towards the sun) make up the ground.
+
+Temperatures are those of a sunny day (paper 2.1: panels above 60 deg C by default 55-65, ground
+much cooler): each module has its own offset (seeded hash of its index, so the station is
+reproducible from ``SceneConfig`` + seed alone), some modules carry a hot cell or a hot substring
+(bypass diode), and panels lose a little apparent temperature at oblique view (sky reflection).
+Repetition is real: every module of every row has the same geometry.
+
+Public API: :class:`RowGeometry`, :class:`SceneConfig`, :func:`scene_preset`, :data:`LAYOUTS`,
+:class:`Scene` (``Scene.build(config, seed, extent_en_m)``, ``scene.intersect(origins, dirs)``,
+``scene.shade(hits, dirs, footprint_m)``), :class:`Hits` and the surface kinds ``KIND_*``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..core.config import check_choice, check_range
+from ..core.errors import ConfigError
+
+LAYOUTS = ('dense', 'utility', 'rooftop')
+
+KIND_NONE = -1  # ray leaves the scene (never for downward rays: the ground is infinite)
+KIND_GROUND = 0
+KIND_PANEL = 1
+KIND_ROOF = 2
+KIND_WALL = 3
+KIND_TREE = 4
+
+_TOP_M = 40.0  # nothing in the scene is higher than this (culling bound)
+
+
+@dataclass(frozen=True)
+class RowGeometry:
+    """Geometry of the rows of one array (all rows of an array are identical)."""
+
+    module_width_m: float = 1.0  # along the row (portrait 60-cell module ~1.0 x 1.7 m)
+    module_length_m: float = 1.7  # up the slope
+    module_gap_m: float = 0.02  # between modules, both directions
+    frame_width_m: float = 0.035  # aluminium frame
+    cells_across: int = 6  # 60-cell module: 6 x 10 cells
+    cells_along: int = 10
+    modules_up: int = 2  # "2P" tables
+    modules_per_table: int = 20
+    table_gap_m: float = 0.5  # between tables along a row
+    tilt_deg: float = 25.0
+    low_edge_height_m: float = 0.6  # lower edge above the mounting surface
+    row_pitch_m: float = 3.7  # horizontal distance between row starts
+
+    def __post_init__(self) -> None:
+        check_range(self, 'module_width_m', 0.2, 5.0)
+        check_range(self, 'module_length_m', 0.2, 5.0)
+        check_range(self, 'module_gap_m', 0.0, 0.5)
+        check_range(self, 'frame_width_m', 0.0, 0.2)
+        check_range(self, 'cells_across', 1, 50)
+        check_range(self, 'cells_along', 1, 50)
+        check_range(self, 'modules_up', 1, 10)
+        check_range(self, 'modules_per_table', 1, 500)
+        check_range(self, 'table_gap_m', 0.0, 20.0)
+        check_range(self, 'tilt_deg', 0.0, 60.0)
+        check_range(self, 'low_edge_height_m', 0.0, 10.0)
+        check_range(self, 'row_pitch_m', 0.5, 50.0)
+        if self.row_pitch_m < self.depth_m:
+            msg = (f'RowGeometry.row_pitch_m must be >= the rows\' horizontal depth '
+                   f'{self.depth_m:.2f} m, got {self.row_pitch_m}')
+            raise ConfigError(msg)
+
+    @property
+    def slope_length_m(self) -> float:
+        """Table length up the slope."""
+        return self.modules_up * (self.module_length_m + self.module_gap_m) - self.module_gap_m
+
+    @property
+    def depth_m(self) -> float:
+        """Horizontal depth of a table across the row."""
+        return self.slope_length_m * math.cos(math.radians(self.tilt_deg))
+
+    @property
+    def table_length_m(self) -> float:
+        """Table length along the row."""
+        pitch = self.module_width_m + self.module_gap_m
+        return self.modules_per_table * pitch - self.module_gap_m
+
+
+_ROOFTOP_ROWS = RowGeometry(modules_up=1, modules_per_table=12, table_gap_m=0.4, tilt_deg=10.0,
+                            low_edge_height_m=0.3, row_pitch_m=1.9)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """A PV station layout. Temperatures are apparent surface temperatures in deg C (sunny day)."""
+
+    layout: str = 'dense'
+    rows: RowGeometry = field(default_factory=RowGeometry)
+    rooftop_rows: RowGeometry = _ROOFTOP_ROWS
+    row_azimuth_deg: float = 180.0  # direction the panels face, clockwise from north
+    block_size_m: tuple[float, float] = (64.0, 44.0)  # along rows x across rows, incl. roads
+    track_width_m: float = 3.0  # service tracks on every block border
+    road_width_m: float = 6.0  # concrete road every `road_every_blocks` borders
+    road_every_blocks: int = 3
+    block_margin_m: float = 1.5  # between the track edge and the first row
+    # block kinds drawn with these weights: pv, building, vegetation, soil
+    block_weights: tuple[float, float, float, float] = (0.7, 0.15, 0.1, 0.05)
+    rooftop_array_probability: float = 0.7  # buildings carrying a rooftop array
+    trees_per_hectare: float = 25.0  # on vegetation blocks and along roads
+    sun_azimuth_deg: float = 200.0
+    sun_elevation_deg: float = 58.0
+    panel_temperature_c: float = 58.0  # paper 2.1: PV panels generally above 60 deg C in sun
+    array_sigma_c: float = 2.0  # array-to-array spread
+    module_sigma_c: float = 1.0  # module-to-module spread
+    cell_sigma_c: float = 0.25
+    hot_cell_probability: float = 0.02  # per module
+    hot_cell_excess_c: tuple[float, float] = (8.0, 25.0)
+    hot_substring_probability: float = 0.01  # per module: one third of the module warmer
+    hot_substring_excess_c: tuple[float, float] = (3.0, 8.0)
+    frame_temperature_c: float = 42.0  # frames read cooler (aluminium, low emissivity)
+    soil_temperature_c: float = 40.0
+    grass_temperature_c: float = 31.0
+    track_temperature_c: float = 41.0  # gravel
+    road_temperature_c: float = 45.0  # concrete
+    shadow_temperature_c: float = 29.0  # ground in panel shadow
+    tree_temperature_c: float = 26.0
+    roof_temperature_c: float = 47.0
+    metal_roof_temperature_c: float = 24.0  # low emissivity reflects the cold sky
+    wall_temperature_c: float = 36.0
+
+    def __post_init__(self) -> None:
+        check_choice(self, 'layout', LAYOUTS)
+        check_range(self, 'row_azimuth_deg', -360.0, 360.0)
+        for value in self.block_size_m:
+            if not (math.isfinite(value) and 10.0 <= value <= 1000.0):
+                msg = ('SceneConfig.block_size_m must be within [10, 1000] m, '
+                       f'got {self.block_size_m}')
+                raise ConfigError(msg)
+        check_range(self, 'track_width_m', 0.0, 20.0)
+        check_range(self, 'road_width_m', 0.0, 30.0)
+        check_range(self, 'road_every_blocks', 1, 100)
+        check_range(self, 'block_margin_m', 0.0, 20.0)
+        if len(self.block_weights) != 4 or min(self.block_weights) < 0 \
+                or sum(self.block_weights) <= 0:
+            msg = ('SceneConfig.block_weights must be 4 non-negative weights, '
+                   f'got {self.block_weights}')
+            raise ConfigError(msg)
+        check_range(self, 'rooftop_array_probability', 0.0, 1.0)
+        check_range(self, 'trees_per_hectare', 0.0, 500.0)
+        check_range(self, 'sun_azimuth_deg', -360.0, 360.0)
+        check_range(self, 'sun_elevation_deg', 5.0, 90.0)
+        check_range(self, 'panel_temperature_c', -40.0, 120.0)
+        check_range(self, 'hot_cell_probability', 0.0, 1.0)
+        check_range(self, 'hot_substring_probability', 0.0, 1.0)
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict (nested dataclasses become dicts, tuples lists)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> SceneConfig:
+        """Inverse of :meth:`to_dict`."""
+        kwargs = dict(values)
+        for name in ('rows', 'rooftop_rows'):
+            if name in kwargs:
+                kwargs[name] = RowGeometry(**kwargs[name])
+        for f in dataclasses.fields(cls):
+            if f.name in kwargs and isinstance(kwargs[f.name], list):
+                kwargs[f.name] = tuple(kwargs[f.name])
+        return cls(**kwargs)
+
+
+def scene_preset(name: str = 'dense', **overrides) -> SceneConfig:
+    """A named layout: ``dense`` (default: large dense ground arrays, panels cover ~85 % of a
+    block, plus buildings), ``utility`` (utility-scale rows with wide spacing, ~40 % cover) or
+    ``rooftop`` (mostly buildings with dense rooftop arrays). ``overrides`` replace fields."""
+    if name not in LAYOUTS:
+        msg = f'layout must be one of {", ".join(LAYOUTS)}, got {name!r}'
+        raise ConfigError(msg)
+    if name == 'dense':
+        base = SceneConfig(layout='dense')
+    elif name == 'utility':
+        base = SceneConfig(layout='utility',
+                           rows=RowGeometry(row_pitch_m=7.5, modules_per_table=28),
+                           block_size_m=(90.0, 60.0), block_weights=(0.85, 0.03, 0.09, 0.03),
+                           trees_per_hectare=12.0)
+    else:
+        base = SceneConfig(layout='rooftop', block_size_m=(48.0, 36.0),
+                           block_weights=(0.1, 0.6, 0.25, 0.05), rooftop_array_probability=0.9,
+                           trees_per_hectare=40.0)
+    return dataclasses.replace(base, **overrides)
+
+
+# ----------------------------------------------------------------------------------------------
+# Hashing and textures: the station is a pure function of (config, seed).
+
+
+def hash_uniform(*keys: np.ndarray) -> np.ndarray:
+    """Deterministic uniform [0, 1) float64 from integer keys (arrays broadcast; splitmix64)."""
+    h = np.full(np.broadcast(*keys).shape, 0x9E3779B97F4A7C15, dtype=np.uint64)
+    with np.errstate(over='ignore'):
+        for k in keys:
+            key = np.asarray(k).astype(np.int64).astype(np.uint64)
+            h = h ^ (key + np.uint64(0x632BE59BD9B4E019) + (h << np.uint64(6))
+                     + (h >> np.uint64(2)))
+            h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+            h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+            h = h ^ (h >> np.uint64(31))
+    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+def _noise_tile(rng: np.random.Generator, size: int, beta: float) -> np.ndarray:
+    """Tileable 1/f^beta noise (size, size) float32 with zero mean and unit std."""
+    white = rng.standard_normal((size, size))
+    f = np.fft.fftfreq(size)
+    k = np.sqrt(f[:, None] ** 2 + f[None, :] ** 2)
+    k[0, 0] = 1.0
+    spec = np.fft.fft2(white) / k ** beta
+    spec[0, 0] = 0.0
+    out = np.real(np.fft.ifft2(spec))
+    return ((out - out.mean()) / out.std()).astype(np.float32)
+
+
+class _Texture:
+    """Multi-channel noise sampled in metres: each channel is a weighted sum of tiles at
+    incommensurate scales, so it never repeats visibly over a station (a single periodic tile would
+    plant false matches). ``weights`` is (layers, channels)."""
+
+    def __init__(self, rng: np.random.Generator, texel_m: tuple[float, ...], beta: float,
+                 weights: np.ndarray, size: int = 256) -> None:
+        w = np.asarray(weights, dtype=np.float32).reshape(len(texel_m), -1)
+        self.channels = w.shape[1]
+        self.layers = []
+        for texel, lw in zip(texel_m, w, strict=True):
+            tile = np.stack([_noise_tile(rng, size, beta) * c for c in lw], axis=2)
+            self.layers.append((np.ascontiguousarray(tile), texel, rng.uniform(0, size, 2)))
+        self.size = size
+
+    def sample(self, e_m: np.ndarray, n_m: np.ndarray) -> np.ndarray:
+        """Texture values (N, channels) float32 at east/north metres (N,)."""
+        n = e_m.size
+        out = np.zeros((n, self.channels), dtype=np.float32)
+        if n == 0:
+            return out
+        # cv2.remap wants 2D maps below 32767 per side: lay the samples out in rows of 1024
+        cols = 1024
+        rows = -(-n // cols)
+        pad = rows * cols - n
+        e32 = np.pad(e_m.reshape(-1).astype(np.float32), (0, pad)).reshape(rows, cols)
+        n32 = np.pad(n_m.reshape(-1).astype(np.float32), (0, pad)).reshape(rows, cols)
+        for tile, texel, offset in self.layers:
+            mx = np.mod(e32 * np.float32(1.0 / texel) + np.float32(offset[0]), self.size)
+            my = np.mod(n32 * np.float32(1.0 / texel) + np.float32(offset[1]), self.size)
+            val = cv2.remap(tile, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+            out += val.reshape(rows * cols, self.channels)[:n]
+        return out
+
+
+def _box_coverage(p: np.ndarray, half_fp: np.ndarray, a: float, b: float,
+                  period: float) -> np.ndarray:
+    """Fraction of the window [p - half_fp, p + half_fp] covered by the periodic band [a, b)."""
+    width = b - a
+
+    def cum(x: np.ndarray) -> np.ndarray:
+        q = np.floor(x / period)
+        return q * width + np.clip(x - q * period - a, 0.0, width)
+
+    return (cum(p + half_fp) - cum(p - half_fp)) / (2.0 * half_fp)
+
+
+# ----------------------------------------------------------------------------------------------
+# Scene objects
+
+
+@dataclass(frozen=True)
+class PvArray:
+    """Parallel rows in a local frame: x along the rows, y up the slope (horizontal), z up."""
+
+    index: int
+    origin_enu_m: np.ndarray  # (3,) row 0's low edge at x = 0; z = mounting surface height
+    azimuth_deg: float
+    geometry: RowGeometry
+    n_rows: int
+    row_length_m: float
+    temperature_c: float
+
+    @property
+    def axes(self) -> tuple[np.ndarray, np.ndarray]:
+        """ENU unit vectors of local x (along the rows) and y (horizontal, up the slope)."""
+        a = math.radians(self.azimuth_deg)
+        face = np.array([math.sin(a), math.cos(a), 0.0])  # horizontal direction panels face
+        return np.array([-face[1], face[0], 0.0]), -face
+
+    def corners_en(self) -> np.ndarray:
+        """(4, 2) east/north corners of the array's ground outline."""
+        x_ax, y_ax = self.axes
+        depth = (self.n_rows - 1) * self.geometry.row_pitch_m + self.geometry.depth_m
+        length = self.row_length_m
+        pts = [self.origin_enu_m + x_ax * x + y_ax * y
+               for x, y in ((0, 0), (length, 0), (length, depth), (0, depth))]
+        return np.array(pts)[:, :2]
+
+
+@dataclass(frozen=True)
+class Building:
+    """A box: centre (E, N), half sizes along its axes, yaw of its first axis, height."""
+
+    index: int
+    centre_en_m: np.ndarray
+    half_size_m: tuple[float, float]
+    yaw_deg: float  # first axis direction, degrees counter-clockwise from east
+    height_m: float
+    metal_roof: bool
+
+
+@dataclass(frozen=True)
+class Tree:
+    index: int
+    centre_enu_m: np.ndarray
+    radius_m: float
+
+
+@dataclass
+class Hits:
+    """Ray hits (N,): distance along the ray, ENU point, surface kind and the local coordinates
+    shading needs. ``surface_id`` packs kind, object, row, table and module into one int64."""
+
+    t: np.ndarray
+    point: np.ndarray  # (N, 3)
+    kind: np.ndarray  # int8
+    obj: np.ndarray  # int32: array / building / tree index
+    row: np.ndarray  # int32: panel row
+    x_m: np.ndarray  # along the row (panels)
+    w_m: np.ndarray  # up the slope (panels)
+    panel_bits: np.ndarray | None = None  # int64 row/table/module bits of panel hits
+
+    @property
+    def surface_id(self) -> np.ndarray:
+        """int64 (N,): 0 ground, else kind << 56 | obj << 36 | row << 20 | table << 8 | module."""
+        sid = np.zeros(len(self.t), dtype=np.int64)
+        hit = self.kind > 0
+        sid[hit] = (self.kind[hit].astype(np.int64) << 56) | (self.obj[hit].astype(np.int64) << 36)
+        return sid if self.panel_bits is None else sid | self.panel_bits
+
+
+class Scene:
+    """The station: PV arrays, buildings, trees, roads and textured ground. Build with
+    :meth:`build`; the result depends only on (config, seed, extent)."""
+
+    def __init__(self, config: SceneConfig, seed: int, extent_en_m: tuple[float, ...],
+                 arrays: list[PvArray], buildings: list[Building], trees: list[Tree]) -> None:
+        self.config = config
+        self.seed = seed
+        self.extent_en_m = tuple(float(v) for v in extent_en_m)
+        self.arrays = arrays
+        self.buildings = buildings
+        self.trees = trees
+        rng = np.random.default_rng([seed, 7])
+        # ground channels: land cover (grass vs soil), soil, grass and gravel detail
+        self._ground_tex = _Texture(rng, (3.1, 0.87, 0.23, 0.061), 1.3,
+                                    [[1.0, 0.3, 0.2, 0.0], [0.3, 1.0, 0.8, 1.0],
+                                     [0.0, 0.6, 0.7, 0.6], [0.0, 0.35, 0.6, 0.3]])
+        self._roof_tex = _Texture(rng, (0.37, 0.089), 1.0, [[1.0], [0.5]])
+        self._tree_tex = _Texture(rng, (0.21, 0.07), 0.8, [[1.0], [0.8]])
+        a = math.radians(config.row_azimuth_deg)
+        self._site_x = np.array([-math.cos(a), math.sin(a)])  # along rows (EN)
+        self._site_y = np.array([-math.sin(a), -math.cos(a)])  # across rows, up the slope
+        el, az = math.radians(config.sun_elevation_deg), math.radians(config.sun_azimuth_deg)
+        self.sun_dir_enu = np.array([math.cos(el) * math.sin(az), math.cos(el) * math.cos(az),
+                                     math.sin(el)])
+
+    mean_ground_height_m = 0.0
+
+    # ------------------------------------------------------------------------------------------
+    @classmethod
+    def build(cls, config: SceneConfig, seed: int, extent_en_m: tuple[float, float, float, float]
+              ) -> Scene:
+        """Lay out blocks covering ``extent_en_m`` = (east_min, north_min, east_max, north_max)."""
+        e0, n0, e1, n1 = (float(v) for v in extent_en_m)
+        if not (e1 > e0 and n1 > n0):
+            msg = f'scene extent must have positive size, got {extent_en_m}'
+            raise ConfigError(msg)
+        rng = np.random.default_rng([seed, 1])
+        a = math.radians(config.row_azimuth_deg)
+        sx = np.array([-math.cos(a), math.sin(a)])
+        sy = np.array([-math.sin(a), -math.cos(a)])
+        corners = np.array([[e0, n0], [e1, n0], [e1, n1], [e0, n1]])
+        cx, cy = corners @ sx, corners @ sy
+        bx, by = config.block_size_m
+        weights = np.asarray(config.block_weights, dtype=np.float64)
+        weights = weights / weights.sum()
+        arrays: list[PvArray] = []
+        buildings: list[Building] = []
+        trees: list[Tree] = []
+        half_track = config.track_width_m / 2.0
+        for i in range(int(math.floor(cx.min() / bx)), int(math.ceil(cx.max() / bx))):
+            for j in range(int(math.floor(cy.min() / by)), int(math.ceil(cy.max() / by))):
+                kind = int(rng.choice(4, p=weights))
+                lo_x = i * bx + half_track + config.block_margin_m
+                lo_y = j * by + half_track + config.block_margin_m
+                size_x = bx - 2 * (half_track + config.block_margin_m)
+                size_y = by - 2 * (half_track + config.block_margin_m)
+                if kind == 0:
+                    arrays.append(cls._make_array(config, config.rows, rng, len(arrays), sx, sy,
+                                                  lo_x, lo_y, size_x, size_y, 0.0))
+                elif kind == 1:
+                    shrink = rng.uniform(0.6, 0.9, 2)
+                    hx, hy = size_x * shrink[0] / 2, size_y * shrink[1] / 2
+                    c_site = np.array([lo_x + size_x / 2, lo_y + size_y / 2])
+                    c_en = c_site[0] * sx + c_site[1] * sy
+                    height = float(rng.uniform(4.0, 10.0))
+                    yaw = math.degrees(math.atan2(sx[1], sx[0]))
+                    buildings.append(Building(len(buildings), c_en, (hx, hy), yaw, height,
+                                              bool(rng.random() < 0.3)))
+                    if rng.random() < config.rooftop_array_probability:
+                        m = 1.0
+                        arrays.append(cls._make_array(
+                            config, config.rooftop_rows, rng, len(arrays), sx, sy,
+                            c_site[0] - hx + m, c_site[1] - hy + m, 2 * hx - 2 * m,
+                            2 * hy - 2 * m, height))
+                elif kind == 2:
+                    area_ha = bx * by / 1e4
+                    for _ in range(rng.poisson(config.trees_per_hectare * area_ha * 3.0)):
+                        p = np.array([rng.uniform(lo_x, lo_x + size_x),
+                                      rng.uniform(lo_y, lo_y + size_y)])
+                        trees.append(cls._make_tree(rng, len(trees), p[0] * sx + p[1] * sy))
+                # trees along the block's lower border (roadside)
+                for _ in range(rng.poisson(config.trees_per_hectare * bx * by / 1e4 * 0.4)):
+                    p = np.array([rng.uniform(i * bx, (i + 1) * bx),
+                                  j * by + half_track + rng.uniform(0.3, 1.0)])
+                    trees.append(cls._make_tree(rng, len(trees), p[0] * sx + p[1] * sy))
+        return cls(config, seed, (e0, n0, e1, n1), arrays, buildings, trees)
+
+    @staticmethod
+    def _make_array(config: SceneConfig, geom: RowGeometry, rng: np.random.Generator, index: int,
+                    sx: np.ndarray, sy: np.ndarray, lo_x: float, lo_y: float, size_x: float,
+                    size_y: float, base_height_m: float) -> PvArray:
+        table_pitch = geom.table_length_m + geom.table_gap_m
+        n_tables = max(1, int((size_x + geom.table_gap_m) // table_pitch))
+        n_rows = max(1, int((size_y - geom.depth_m) // geom.row_pitch_m) + 1)
+        length = n_tables * table_pitch - geom.table_gap_m
+        origin_en = lo_x * sx + lo_y * sy
+        return PvArray(index, np.array([origin_en[0], origin_en[1], base_height_m]),
+                       config.row_azimuth_deg, geom, n_rows, length,
+                       config.panel_temperature_c + float(rng.normal(0.0, config.array_sigma_c)))
+
+    @staticmethod
+    def _make_tree(rng: np.random.Generator, index: int, en: np.ndarray) -> Tree:
+        r = float(rng.uniform(1.3, 3.2))
+        return Tree(index, np.array([en[0], en[1], r + float(rng.uniform(1.5, 3.5))]), r)
+
+    # ------------------------------------------------------------------------------------------
+    # Ray casting
+
+    def intersect(self, origins: np.ndarray, dirs: np.ndarray, *, panels_only: bool = False
+                  ) -> Hits:
+        """Closest hits of rays ``origins`` (N, 3) or (3,) + t ``dirs`` (N, 3), ENU metres.
+
+        Downward rays always hit something (the ground is an infinite plane at up = 0); upward rays
+        that miss every object get kind KIND_NONE and t = inf. ``panels_only`` tests only the
+        panels (shadow rays).
+        """
+        d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
+        n = len(d)
+        o = np.asarray(origins, dtype=np.float64)
+        o = np.broadcast_to(o, (n, 3)) if o.ndim == 1 else o.reshape(-1, 3)
+        t = np.full(n, np.inf)
+        kind = np.full(n, KIND_NONE, dtype=np.int8)
+        obj = np.zeros(n, dtype=np.int32)
+        row = np.zeros(n, dtype=np.int32)
+        x_m = np.zeros(n)
+        w_m = np.zeros(n)
+        if not panels_only:
+            with np.errstate(divide='ignore', invalid='ignore'):
+                tg = -o[:, 2] / d[:, 2]
+            ok = tg > 0
+            t[ok] = tg[ok]
+            kind[ok] = KIND_GROUND
+        if n == 0:
+            return Hits(t, np.zeros((0, 3)), kind, obj, row, x_m, w_m)
+        # EN bounding boxes of the rays between up = 0 and up = top, for culling
+        with np.errstate(divide='ignore', invalid='ignore'):
+            s0 = -o[:, 2] / d[:, 2]
+            s1 = (_TOP_M - o[:, 2]) / d[:, 2]
+        s0 = np.where(np.isfinite(s0), np.clip(s0, 0.0, 1e4), 0.0)
+        s1 = np.where(np.isfinite(s1), np.clip(s1, 0.0, 1e4), 0.0)
+        p0 = o[:, :2] + s0[:, None] * d[:, :2]
+        p1 = o[:, :2] + s1[:, None] * d[:, :2]
+        lo_en = np.minimum(p0, p1)
+        hi_en = np.maximum(p0, p1)
+        box = (lo_en.min(axis=0), hi_en.max(axis=0))
+
+        def candidates(lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
+            if np.any(hi < box[0]) or np.any(lo > box[1]):
+                return None
+            sel = np.nonzero((hi_en[:, 0] >= lo[0]) & (lo_en[:, 0] <= hi[0])
+                             & (hi_en[:, 1] >= lo[1]) & (lo_en[:, 1] <= hi[1]))[0]
+            return sel if len(sel) else None
+
+        for arr in self.arrays:
+            c = arr.corners_en()
+            sel = candidates(c.min(axis=0), c.max(axis=0))
+            if sel is not None:
+                self._intersect_array(arr, o[sel], d[sel], sel, t, kind, obj, row, x_m, w_m)
+        if not panels_only:
+            for b in self.buildings:
+                r = math.hypot(*b.half_size_m)
+                sel = candidates(b.centre_en_m - r, b.centre_en_m + r)
+                if sel is not None:
+                    self._intersect_building(b, o[sel], d[sel], sel, t, kind, obj)
+            for tr in self.trees:
+                c = tr.centre_enu_m[:2]
+                sel = candidates(c - tr.radius_m, c + tr.radius_m)
+                if sel is not None:
+                    self._intersect_tree(tr, o[sel], d[sel], sel, t, kind, obj)
+        point = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
+        point[~np.isfinite(t)] = np.nan
+        hits = Hits(t, point, kind, obj, row, x_m, w_m)
+        hits.panel_bits = self._panel_bits(hits)
+        return hits
+
+    @staticmethod
+    def _intersect_array(arr: PvArray, o: np.ndarray, d: np.ndarray, sel: np.ndarray,
+                         t: np.ndarray, kind: np.ndarray, obj: np.ndarray, row: np.ndarray,
+                         x_m: np.ndarray, w_m: np.ndarray) -> None:
+        g = arr.geometry
+        x_ax, y_ax = arr.axes
+        rel = o - arr.origin_enu_m
+        ox, oy, oz = rel @ x_ax, rel @ y_ax, rel[:, 2]
+        dx, dy, dz = d @ x_ax, d @ y_ax, d[:, 2]
+        tilt = math.radians(g.tilt_deg)
+        st, ct = math.sin(tilt), math.cos(tilt)
+        h_lo = g.low_edge_height_m
+        h_hi = h_lo + g.slope_length_m * st
+        with np.errstate(divide='ignore', invalid='ignore'):
+            ta = (h_hi - oz) / dz
+            tb = (h_lo - oz) / dz
+        ya, yb = oy + ta * dy, oy + tb * dy
+        denom = -st * dy + ct * dz
+        num0 = -(-st * oy + ct * oz)
+        pitch = g.row_pitch_m
+        table_pitch = g.table_length_m + g.table_gap_m
+        best = t[sel].copy()
+        kbest = np.full(len(sel), -1, dtype=np.int64)
+        xbest = np.zeros(len(sel))
+        wbest = np.zeros(len(sel))
+        with np.errstate(invalid='ignore', divide='ignore'):
+            k_lo = np.floor(np.nan_to_num(np.minimum(ya, yb), nan=-1e9, posinf=1e9, neginf=-1e9)
+                            / pitch)
+            k_hi = np.floor(np.nan_to_num(np.maximum(ya, yb), nan=-1e9, posinf=1e9, neginf=-1e9)
+                            / pitch)
+            for k in (k_lo, k_hi):
+                k = np.clip(k, -1, arr.n_rows).astype(np.int64)
+                c_k = ct * h_lo - st * k * pitch
+                tk = (c_k + num0) / denom
+                yk = oy + tk * dy - k * pitch
+                xk = ox + tk * dx
+                ok = ((k >= 0) & (k < arr.n_rows) & (tk > 0) & (tk < best) & (yk >= 0)
+                      & (yk <= g.depth_m) & (xk >= 0) & (xk <= arr.row_length_m)
+                      & (np.mod(xk, table_pitch) <= g.table_length_m))
+                best = np.where(ok, tk, best)
+                kbest = np.where(ok, k, kbest)
+                xbest = np.where(ok, xk, xbest)
+                wbest = np.where(ok, yk / ct, wbest)
+        hit = kbest >= 0
+        idx = sel[hit]
+        t[idx] = best[hit]
+        kind[idx] = KIND_PANEL
+        obj[idx] = arr.index
+        row[idx] = kbest[hit]
+        x_m[idx] = xbest[hit]
+        w_m[idx] = wbest[hit]
+
+    @staticmethod
+    def _intersect_building(b: Building, o: np.ndarray, d: np.ndarray, sel: np.ndarray,
+                            t: np.ndarray, kind: np.ndarray, obj: np.ndarray) -> None:
+        yaw = math.radians(b.yaw_deg)
+        ax = np.array([math.cos(yaw), math.sin(yaw)])
+        ay = np.array([-ax[1], ax[0]])
+        rel = o[:, :2] - b.centre_en_m
+        lo = np.array([-b.half_size_m[0], -b.half_size_m[1], 0.0])
+        hi = np.array([b.half_size_m[0], b.half_size_m[1], b.height_m])
+        oo = np.stack([rel @ ax, rel @ ay, o[:, 2]], axis=1)
+        dd = np.stack([d[:, :2] @ ax, d[:, :2] @ ay, d[:, 2]], axis=1)
+        with np.errstate(divide='ignore', invalid='ignore'):
+            t1 = (lo - oo) / dd
+            t2 = (hi - oo) / dd
+        tmin = np.nanmax(np.minimum(t1, t2), axis=1)
+        tmax = np.nanmin(np.maximum(t1, t2), axis=1)
+        ok = (tmax >= tmin) & (tmin > 0) & (tmin < t[sel])
+        idx = sel[ok]
+        t[idx] = tmin[ok]
+        # roof when the entry is through the top face
+        top = np.isclose(oo[ok, 2] + tmin[ok] * dd[ok, 2], b.height_m, atol=1e-6)
+        kind[idx] = np.where(top, KIND_ROOF, KIND_WALL)
+        obj[idx] = b.index
+
+    @staticmethod
+    def _intersect_tree(tr: Tree, o: np.ndarray, d: np.ndarray, sel: np.ndarray, t: np.ndarray,
+                        kind: np.ndarray, obj: np.ndarray) -> None:
+        rel = o - tr.centre_enu_m
+        b = np.einsum('ij,ij->i', rel, d)
+        c = np.einsum('ij,ij->i', rel, rel) - tr.radius_m ** 2
+        disc = b * b - c
+        ok = disc >= 0
+        tt = np.where(ok, -b - np.sqrt(np.where(ok, disc, 0.0)), np.inf)
+        ok &= (tt > 0) & (tt < t[sel])
+        idx = sel[ok]
+        t[idx] = tt[ok]
+        kind[idx] = KIND_TREE
+        obj[idx] = tr.index
+
+    def _panel_bits(self, hits: Hits) -> np.ndarray:
+        bits = np.zeros(len(hits.t), dtype=np.int64)
+        pan = np.nonzero(hits.kind == KIND_PANEL)[0]
+        if len(pan) == 0:
+            return bits
+        table, col, up = self._module_index(hits, pan)
+        g_up = np.array([self.arrays[i].geometry.modules_up for i in hits.obj[pan]])
+        module = col * g_up + up
+        bits[pan] = ((hits.row[pan].astype(np.int64) & 0xFFFF) << 20) \
+            | ((table & 0xFFF) << 8) | (module & 0xFF)
+        return bits
+
+    def _module_index(self, hits: Hits, pan: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Table, module column along the table and module up the slope of panel hits."""
+        table = np.zeros(len(pan), dtype=np.int64)
+        col = np.zeros(len(pan), dtype=np.int64)
+        up = np.zeros(len(pan), dtype=np.int64)
+        for ai in np.unique(hits.obj[pan]):
+            m = hits.obj[pan] == ai
+            g = self.arrays[ai].geometry
+            tp = g.table_length_m + g.table_gap_m
+            x = hits.x_m[pan][m]
+            table[m] = np.floor(x / tp).astype(np.int64)
+            xt = x - table[m] * tp
+            col[m] = np.clip(np.floor(xt / (g.module_width_m + g.module_gap_m)), 0,
+                             g.modules_per_table - 1).astype(np.int64)
+            up[m] = np.clip(np.floor(hits.w_m[pan][m] / (g.module_length_m + g.module_gap_m)), 0,
+                            g.modules_up - 1).astype(np.int64)
+        return table, col, up
+
+    # ------------------------------------------------------------------------------------------
+    # Shading
+
+    def shade(self, hits: Hits, dirs: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
+        """Apparent temperature (N,) float32 deg C of the hits seen along ``dirs`` (N, 3); the
+        pixel footprint (N,) in metres sets how sub-pixel lines (frames, gaps, cells) blend."""
+        cfg = self.config
+        n = len(hits.t)
+        temp = np.full(n, cfg.soil_temperature_c, dtype=np.float32)
+        fp = np.maximum(np.asarray(footprint_m, dtype=np.float64).reshape(-1), 1e-3)
+        groups = {k: np.nonzero(hits.kind == k)[0] for k in
+                  (KIND_GROUND, KIND_PANEL, KIND_ROOF, KIND_WALL, KIND_TREE)}
+        if len(groups[KIND_GROUND]):
+            temp[groups[KIND_GROUND]] = self._shade_ground(hits.point[groups[KIND_GROUND]],
+                                                           fp[groups[KIND_GROUND]])
+        if len(groups[KIND_PANEL]):
+            temp[groups[KIND_PANEL]] = self._shade_panels(hits, groups[KIND_PANEL], dirs, fp)
+        for k in (KIND_ROOF, KIND_WALL):
+            idx = groups[k]
+            if len(idx):
+                metal = np.array([b.metal_roof for b in self.buildings])[hits.obj[idx]]
+                base = np.where(metal, cfg.metal_roof_temperature_c, cfg.roof_temperature_c) \
+                    if k == KIND_ROOF else np.full(len(idx), cfg.wall_temperature_c)
+                p = hits.point[idx]
+                temp[idx] = base + 1.2 * self._roof_tex.sample(p[:, 0] + p[:, 2], p[:, 1])[:, 0]
+                if k == KIND_ROOF:
+                    temp[idx] = np.where(self._in_shadow(p), base - 9.0, temp[idx])
+        idx = groups[KIND_TREE]
+        if len(idx):
+            p = hits.point[idx]
+            temp[idx] = cfg.tree_temperature_c + 1.5 * self._tree_tex.sample(
+                p[:, 0] + p[:, 2], p[:, 1] - p[:, 2])[:, 0]
+        return temp
+
+    def _in_shadow(self, points: np.ndarray) -> np.ndarray:
+        """True where the sun is hidden by a panel (ground and roofs)."""
+        origins = points + 1e-3 * self.sun_dir_enu
+        sh = self.intersect(origins, np.broadcast_to(self.sun_dir_enu, points.shape),
+                            panels_only=True)
+        return sh.kind == KIND_PANEL
+
+    def _shade_ground(self, p: np.ndarray, fp: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        e, n = p[:, 0], p[:, 1]
+        tex = self._ground_tex.sample(e, n)
+        grass = np.clip((tex[:, 0] - 0.2) / 0.5 + 0.5, 0.0, 1.0)
+        soil_t = cfg.soil_temperature_c + 1.4 * tex[:, 1]
+        grass_t = cfg.grass_temperature_c + 1.8 * tex[:, 2]
+        temp = grass * grass_t + (1.0 - grass) * soil_t
+        # tracks and roads: bands on the block borders, in the site frame
+        sx, sy = p[:, :2] @ self._site_x, p[:, :2] @ self._site_y
+        bx, by = cfg.block_size_m
+        half = fp / 2.0
+        road_fx = np.zeros(len(p))
+        track_fx = np.zeros(len(p))
+        for coord, size in ((sx, bx), (sy, by)):
+            period = size * cfg.road_every_blocks
+            w = cfg.road_width_m
+            road_fx = np.maximum(road_fx, _box_coverage(coord + w / 2, half, 0.0, w, period))
+            w = cfg.track_width_m
+            track_fx = np.maximum(track_fx, _box_coverage(coord + w / 2, half, 0.0, w, size))
+        track_fx = np.maximum(track_fx - road_fx, 0.0)
+        road_t = cfg.road_temperature_c + 0.5 * tex[:, 3]
+        track_t = cfg.track_temperature_c + 1.0 * tex[:, 3]
+        temp = (1.0 - road_fx - track_fx) * temp + road_fx * road_t + track_fx * track_t
+        shadow = self._in_shadow(p)
+        temp = np.where(shadow, cfg.shadow_temperature_c + 0.6 * tex[:, 1], temp)
+        return temp.astype(np.float32)
+
+    def _shade_panels(self, hits: Hits, pan: np.ndarray, dirs: np.ndarray,
+                      fp: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        table, col, up = self._module_index(hits, pan)
+        ai = hits.obj[pan]
+        rows = hits.row[pan]
+        out = np.empty(len(pan), dtype=np.float64)
+        for a in np.unique(ai):
+            m = ai == a
+            arr = self.arrays[a]
+            g = arr.geometry
+            key = (np.int64(self.seed), np.int64(a), rows[m], table[m], col[m], up[m])
+            mod_t = arr.temperature_c + cfg.module_sigma_c * _gauss(hash_uniform(*key, 1),
+                                                                    hash_uniform(*key, 2))
+            # position inside the module (metres): along the row u, up the slope v
+            tp = g.table_length_m + g.table_gap_m
+            u = hits.x_m[pan][m] - table[m] * tp - col[m] * (g.module_width_m + g.module_gap_m)
+            v = hits.w_m[pan][m] - up[m] * (g.module_length_m + g.module_gap_m)
+            half = fp[pan][m] / 2.0
+            cell_u = np.clip(np.floor(u / g.module_width_m * g.cells_across), 0,
+                             g.cells_across - 1)
+            cell_v = np.clip(np.floor(v / g.module_length_m * g.cells_along), 0,
+                             g.cells_along - 1)
+            ckey = (*key, cell_u.astype(np.int64), cell_v.astype(np.int64))
+            cell_t = mod_t + cfg.cell_sigma_c * (hash_uniform(*ckey, 3) - 0.5) * 3.46
+            hot = hash_uniform(*key, 4) < cfg.hot_cell_probability
+            hot_cell = hot & (cell_u == np.floor(hash_uniform(*key, 5) * g.cells_across)) \
+                & (cell_v == np.floor(hash_uniform(*key, 6) * g.cells_along))
+            lo_c, hi_c = cfg.hot_cell_excess_c
+            cell_t = cell_t + hot_cell * (lo_c + (hi_c - lo_c) * hash_uniform(*key, 7))
+            sub = hash_uniform(*key, 8) < cfg.hot_substring_probability
+            third = np.floor(hash_uniform(*key, 9) * 3)
+            in_sub = sub & (np.floor(cell_u / g.cells_across * 3) == third)
+            lo_s, hi_s = cfg.hot_substring_excess_c
+            cell_t = cell_t + in_sub * (lo_s + (hi_s - lo_s) * hash_uniform(*key, 10))
+            # warmer towards the top of the table (convection), cooler at oblique view (sky)
+            cell_t = cell_t + 1.5 * (hits.w_m[pan][m] / g.slope_length_m - 0.5)
+            mw, ml = g.module_width_m, g.module_length_m
+            pu, pv = mw + g.module_gap_m, ml + g.module_gap_m
+            fw = g.frame_width_m
+            gap_u = _box_coverage(u, half, mw, pu, pu)
+            gap_v = _box_coverage(v, half, ml, pv, pv)
+            fr_u = _box_coverage(u, half, 0.0, fw, pu) + _box_coverage(u, half, mw - fw, mw, pu)
+            fr_v = _box_coverage(v, half, 0.0, fw, pv) + _box_coverage(v, half, ml - fw, ml, pv)
+            line_w = 0.004
+            cl_u = _box_coverage(u + line_w / 2, half, 0.0, line_w, mw / g.cells_across)
+            cl_v = _box_coverage(v + line_w / 2, half, 0.0, line_w, ml / g.cells_along)
+            cells = np.clip(1.0 - gap_u - fr_u, 0, 1) * np.clip(1.0 - gap_v - fr_v, 0, 1)
+            gaps = 1.0 - np.clip(1.0 - gap_u, 0, 1) * np.clip(1.0 - gap_v, 0, 1)
+            frames = np.clip(1.0 - cells - gaps, 0.0, 1.0)
+            cell_t = cell_t - 2.5 * np.clip(cl_u + cl_v, 0.0, 1.0)
+            out[m] = cells * cell_t + frames * cfg.frame_temperature_c \
+                + gaps * cfg.shadow_temperature_c
+        # sky reflection: apparent temperature drops with the angle to the panel normal
+        normals = self._panel_normals(ai)
+        cos_v = np.abs(np.einsum('ij,ij->i', normals, np.asarray(dirs)[pan]))
+        out -= 6.0 * (1.0 - cos_v)
+        return out.astype(np.float32)
+
+    def _panel_normals(self, ai: np.ndarray) -> np.ndarray:
+        table = np.zeros((len(self.arrays), 3))
+        for arr in self.arrays:
+            _, y_ax = arr.axes
+            tilt = math.radians(arr.geometry.tilt_deg)
+            table[arr.index] = -math.sin(tilt) * y_ax + np.array([0.0, 0.0, math.cos(tilt)])
+        return table[ai]
+
+
+def _gauss(u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
+    """Standard normal samples from two uniforms (Box-Muller)."""
+    return np.sqrt(-2.0 * np.log(np.maximum(u1, 1e-12))) * np.cos(2.0 * math.pi * u2)

@@ -1,0 +1,166 @@
+"""Ground truth of a simulated survey: exact poses and the scene, for ray casting any pixel.
+
+:class:`GroundTruth` answers "what surface point does pixel (u, v) of image ``stamp_ns`` see?"
+(:meth:`GroundTruth.raycast`, NaN where the ray leaves the scene) and the surface it belongs to
+(:meth:`GroundTruth.surface_id`), and projects ENU points into any image. The evaluator and the
+matching engineers' tests use it to decide whether two observations are the same point.
+
+On disk (beside the bag, ``<output>/truth/``, see :func:`save_truth` / :func:`load_truth`):
+
+* ``cameras.csv``: the export contract
+  (``stamp_ns,latitude_deg,longitude_deg,altitude_m,qx,qy,qz,qw``, quaternion = optical -> ENU,
+  ellipsoidal altitude) with the exact pose at every image stamp, plus extra columns
+  ``east_m,north_m,up_m,strip`` (strip -1 = turn image).
+* ``scene.json``: ``format`` (``pv_thermal_truth/1``), ``seed``, ``scene`` (SceneConfig as a dict),
+  ``extent_en_m``, ``enu_origin`` (latitude_deg, longitude_deg, altitude_m),
+  ``mean_ground_height_m``, ``intrinsics`` (width_px, height_px, fx_px, fy_px, cx_px, cy_px,
+  distortion) and ``survey`` (the SurveyConfig that made it, for the record). ``Scene.build(scene,
+  seed, extent_en_m)`` rebuilds the identical station.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..core.errors import InputError
+from ..core.geometry import CameraIntrinsics, CameraPose, EnuFrame, quaternion_xyzw_from_matrix
+from .scene import KIND_NONE, Scene, SceneConfig
+
+TRUTH_FORMAT = 'pv_thermal_truth/1'
+
+
+class GroundTruth:
+    """Exact camera poses by stamp plus the scene they look at."""
+
+    def __init__(self, scene: Scene, intrinsics: CameraIntrinsics, enu: EnuFrame,
+                 poses: dict[int, CameraPose], strips: dict[int, int] | None = None) -> None:
+        self.scene = scene
+        self.intrinsics = intrinsics
+        self.enu = enu
+        self.poses = dict(poses)
+        self.strips = dict(strips or {})
+        self.mean_ground_height_m = scene.mean_ground_height_m
+
+    @property
+    def stamps_ns(self) -> list[int]:
+        return sorted(self.poses)
+
+    def pose(self, stamp_ns: int) -> CameraPose:
+        """True pose of the image with this stamp; InputError for an unknown stamp."""
+        try:
+            return self.poses[int(stamp_ns)]
+        except KeyError:
+            msg = f'no image with stamp {stamp_ns} ns in the ground truth'
+            raise InputError(msg) from None
+
+    def _hits(self, stamp_ns: int, uv_px: np.ndarray):
+        pose = self.pose(stamp_ns)
+        uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+        return self.scene.intersect(pose.position_enu_m, pose.rays_enu(uv, self.intrinsics))
+
+    def raycast(self, stamp_ns: int, uv_px: np.ndarray) -> np.ndarray:
+        """ENU points (N, 3) seen by pixels (N, 2) of image ``stamp_ns``; NaN rows where the ray
+        leaves the scene. Pixels follow the OpenCV convention (centres at integers)."""
+        return self._hits(stamp_ns, uv_px).point
+
+    def surface_id(self, stamp_ns: int, uv_px: np.ndarray) -> np.ndarray:
+        """int64 (N,) surface ids (0 ground, else kind/object/row/table/module bits, -1 none)."""
+        hits = self._hits(stamp_ns, uv_px)
+        sid = hits.surface_id
+        sid[hits.kind == KIND_NONE] = -1
+        return sid
+
+    def project(self, stamp_ns: int, points_enu_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (N, 2) and depths (N,) of ENU points in image ``stamp_ns``."""
+        return self.pose(stamp_ns).project(points_enu_m, self.intrinsics)
+
+    def visible(self, stamp_ns: int, points_enu_m: np.ndarray, tolerance_m: float = 0.05
+                ) -> np.ndarray:
+        """True where the point is inside image ``stamp_ns`` and not hidden by another surface."""
+        pts = np.asarray(points_enu_m, dtype=np.float64).reshape(-1, 3)
+        uv, depth = self.project(stamp_ns, pts)
+        ok = np.isfinite(uv).all(axis=1) & self.intrinsics.contains(np.nan_to_num(uv, nan=-9))
+        out = np.zeros(len(pts), dtype=bool)
+        if ok.any():
+            seen = self.raycast(stamp_ns, uv[ok])
+            dist = np.linalg.norm(seen - pts[ok], axis=1)
+            out[ok] = np.nan_to_num(dist, nan=np.inf) <= tolerance_m
+        return out
+
+
+def save_truth(directory: Path, truth: GroundTruth, *, seed: int, survey: dict | None = None
+               ) -> None:
+    """Write ``cameras.csv`` and ``scene.json`` into ``directory`` (created)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    stamps = truth.stamps_ns
+    pos = np.array([truth.poses[s].position_enu_m for s in stamps]).reshape(-1, 3)
+    geo = truth.enu.geodetic_from_enu(pos) if len(stamps) else np.zeros((0, 3))
+    with open(directory / 'cameras.csv', 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(['stamp_ns', 'latitude_deg', 'longitude_deg', 'altitude_m', 'qx', 'qy', 'qz',
+                    'qw', 'east_m', 'north_m', 'up_m', 'strip'])
+        for s, g, p in zip(stamps, geo, pos, strict=True):
+            q = quaternion_xyzw_from_matrix(truth.poses[s].enu_from_optical)
+            w.writerow([s, f'{g[0]:.10f}', f'{g[1]:.10f}', f'{g[2]:.4f}',
+                        *(f'{v:.10f}' for v in q), *(f'{v:.4f}' for v in p),
+                        truth.strips.get(s, 0)])
+    k = truth.intrinsics
+    doc = {
+        'format': TRUTH_FORMAT,
+        'seed': int(seed),
+        'scene': truth.scene.config.to_dict(),
+        'extent_en_m': list(truth.scene.extent_en_m),
+        'enu_origin': {'latitude_deg': truth.enu.latitude_deg,
+                       'longitude_deg': truth.enu.longitude_deg,
+                       'altitude_m': truth.enu.altitude_m},
+        'mean_ground_height_m': truth.mean_ground_height_m,
+        'intrinsics': {'width_px': k.width_px, 'height_px': k.height_px, 'fx_px': k.fx_px,
+                       'fy_px': k.fy_px, 'cx_px': k.cx_px, 'cy_px': k.cy_px,
+                       'distortion': list(k.distortion)},
+        'survey': survey or {},
+    }
+    (directory / 'scene.json').write_text(json.dumps(doc, indent=2) + '\n')
+
+
+def load_truth(directory: Path) -> GroundTruth:
+    """Rebuild the :class:`GroundTruth` written by :func:`save_truth`.
+
+    The exact poses come from the ENU columns of ``cameras.csv`` (so no geodetic round trip) and
+    the rotations from the quaternion columns."""
+    from ..core.geometry import matrix_from_quaternion_xyzw
+
+    directory = Path(directory)
+    try:
+        doc = json.loads((directory / 'scene.json').read_text())
+    except (OSError, ValueError) as exc:
+        msg = f'cannot read {directory / "scene.json"}: {exc}'
+        raise InputError(msg) from exc
+    if doc.get('format') != TRUTH_FORMAT:
+        msg = f'{directory / "scene.json"}: format {doc.get("format")!r}, expected {TRUTH_FORMAT}'
+        raise InputError(msg)
+    scene = Scene.build(SceneConfig.from_dict(doc['scene']), int(doc['seed']),
+                        tuple(doc['extent_en_m']))
+    k = dict(doc['intrinsics'])
+    k['distortion'] = tuple(k.get('distortion', ()))
+    intrinsics = CameraIntrinsics(**k)
+    o = doc['enu_origin']
+    enu = EnuFrame(o['latitude_deg'], o['longitude_deg'], o['altitude_m'])
+    poses: dict[int, CameraPose] = {}
+    strips: dict[int, int] = {}
+    try:
+        with open(directory / 'cameras.csv', newline='') as f:
+            for row in csv.DictReader(f):
+                stamp = int(row['stamp_ns'])
+                q = [float(row[c]) for c in ('qx', 'qy', 'qz', 'qw')]
+                p = [float(row[c]) for c in ('east_m', 'north_m', 'up_m')]
+                poses[stamp] = CameraPose(np.array(p), matrix_from_quaternion_xyzw(np.array(q)))
+                strips[stamp] = int(row.get('strip', 0))
+    except (OSError, KeyError, ValueError) as exc:
+        msg = f'cannot read {directory / "cameras.csv"}: {exc}'
+        raise InputError(msg) from exc
+    return GroundTruth(scene, intrinsics, enu, poses, strips)
