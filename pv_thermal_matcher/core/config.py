@@ -48,21 +48,54 @@ class BlockConfig:
 
     block_size_px: int = 100  # paper: 100 x 100 px blocks
     blue_threshold: float = 64.0  # paper: mean B <= 64 -> PV (ironbow-like RGB palettes)
+    # Mono / radiometric input (mono8, mono16, 32FC1): the equivalent rule on intensity. 'otsu'
+    # splits the image's own intensity histogram (palette- and unit-free); 'fixed' uses
+    # mono_threshold in the image's native unit (DN, or deg C for 32FC1): warmer -> PV.
+    mono_rule: str = 'otsu'
+    mono_threshold: float = 45.0  # native units, only for mono_rule='fixed' (e.g. deg C)
+    # Partly covered blocks (utility rows): a block whose panel-pixel fraction lies between
+    # mixed_fraction_min and 1 - mixed_fraction_min feeds BOTH the line and the point extractor,
+    # so panel edges in mostly-ground blocks are not lost to the point side.
+    mixed_fraction_min: float = 0.08
+    # Image normalisation to 8 bit for the detectors: percentiles clipped for mono16 / 32FC1.
+    normalise_low_percent: float = 1.0
+    normalise_high_percent: float = 99.0
 
     def __post_init__(self) -> None:
         check_range(self, 'block_size_px', 8, 4096)
         check_range(self, 'blue_threshold', 0, 255)
+        check_choice(self, 'mono_rule', ('otsu', 'fixed'))
+        check_range(self, 'mono_threshold')
+        check_range(self, 'mixed_fraction_min', 0.0, 0.5)
+        check_range(self, 'normalise_low_percent', 0.0, 50.0)
+        check_range(self, 'normalise_high_percent', 50.0, 100.0)
 
 
 @dataclass(frozen=True)
 class CriteriaConfig:
-    """Mismatch rejection criteria (paper 2.2.1-2.3.2, Table 1)."""
+    """Mismatch rejection criteria (paper 2.2.1-2.3.2, Table 1). Each one can be switched off."""
 
     length_ratio_max: float = 0.1  # paper's delta_1: longer/shorter - 1 above this -> rejected
     slope_difference_max: float = 0.2  # paper's delta_2: ||k1| - |k2|| above this -> rejected
     footprint_overlap_min: float = 0.5  # paper's delta_3 (50 %): pairs below are not matched
     reprojection_error_max_px: float = 3.0  # paper's delta_4: forward-intersection reprojection
     post_adjustment_rmse_factor: float = 3.0  # paper 2.2.3: residual > 3 x RMSE -> rejected
+    use_length: bool = True
+    use_slope: bool = True
+    use_coordinate_difference: bool = True
+    use_reprojection: bool = True
+    # Coordinate difference (2.2.3): a match is a gross error when its displacement residual
+    # after the pair's mapping deviates from the pair's median by more than this many robust
+    # sigmas (1.4826 MAD), but never below the floor (parallax of panels vs. ground).
+    coordinate_difference_sigmas: float = 3.0
+    coordinate_difference_floor_px: float = 3.0
+    # Forward intersection (2.3.2): the triangulated point must also lie in a plausible height
+    # band around the mean ground height; repetition shifts along the epipolar line intersect
+    # well but land metres above or below the site.
+    height_below_ground_max_m: float = 2.0
+    height_above_ground_max_m: float = 5.0
+    # Strip-end turns: yaw change between consecutive images above this -> slope skipped.
+    turn_yaw_rate_deg: float = 8.0
 
     def __post_init__(self) -> None:
         check_range(self, 'length_ratio_max', 0.0, low_open=True)
@@ -70,6 +103,125 @@ class CriteriaConfig:
         check_range(self, 'footprint_overlap_min', 0.0, 1.0)
         check_range(self, 'reprojection_error_max_px', 0.0, low_open=True)
         check_range(self, 'post_adjustment_rmse_factor', 1.0)
+        check_range(self, 'coordinate_difference_sigmas', 0.5)
+        check_range(self, 'coordinate_difference_floor_px', 0.0)
+        check_range(self, 'height_below_ground_max_m', 0.0)
+        check_range(self, 'height_above_ground_max_m', 0.0)
+        check_range(self, 'turn_yaw_rate_deg', 0.0, 180.0, low_open=True)
+
+
+@dataclass(frozen=True)
+class LineConfig:
+    """PV-block line features: Canny, LSD segments, LBD descriptors (paper 2.2)."""
+
+    canny_low: float = 40.0  # hysteresis thresholds on the 8-bit feature image
+    canny_high: float = 120.0
+    edge_support_min: float = 0.6  # fraction of a segment's samples on (dilated) Canny edges
+    min_length_px: float = 15.0
+    max_lines: int = 600  # longest kept: bounds LBD time
+
+    def __post_init__(self) -> None:
+        check_range(self, 'canny_low', 0.0, 1000.0)
+        check_range(self, 'canny_high', 0.0, 1000.0)
+        check_range(self, 'edge_support_min', 0.0, 1.0)
+        check_range(self, 'min_length_px', 2.0)
+        check_range(self, 'max_lines', 1, 100000)
+
+
+@dataclass(frozen=True)
+class PointConfig:
+    """Background-block point features (paper 2.3: SIFT)."""
+
+    max_points: int = 1500
+    contrast_threshold: float = 0.02  # OpenCV default 0.04; thermal ground texture is faint
+    edge_threshold: float = 10.0
+    # OpenCV's SIFT always doubles the image first; 0.5 runs it at half size, which is the
+    # same as COLMAP's first_octave=0 and about 4x faster (platform.md timings).
+    scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_range(self, 'max_points', 0, 100000)
+        check_range(self, 'contrast_threshold', 0.0, 1.0)
+        check_range(self, 'edge_threshold', 1.0)
+        check_range(self, 'scale', 0.1, 2.0)
+
+
+@dataclass(frozen=True)
+class NeighbourConfig:
+    """Sliding window of neighbour images chosen by predicted footprint overlap (paper 2.3.1)."""
+
+    window_images: int = 120  # images kept for matching (bounds memory); older are forgotten
+    max_neighbours: int = 6
+    min_cross_strip: int = 2  # reserve this many slots for images of other strips
+    strip_yaw_change_deg: float = 60.0  # heading change that starts a new strip
+
+    def __post_init__(self) -> None:
+        check_range(self, 'window_images', 1, 100000)
+        check_range(self, 'max_neighbours', 1, 1000)
+        check_range(self, 'min_cross_strip', 0, 1000)
+        check_range(self, 'strip_yaw_change_deg', 0.0, 180.0, low_open=True)
+
+
+@dataclass(frozen=True)
+class MatchConfig:
+    """Prior-guided pair matching: predicted mapping, coarse alignment, gated descriptors."""
+
+    # Prior uncertainty -> search radius of the coarse alignment: 3 sigma of the predicted
+    # displacement, from position and attitude sigmas, clipped to this range.
+    search_radius_min_px: float = 24.0
+    search_radius_max_px: float = 96.0
+    align_scale: float = 0.5  # coarse alignment on a downsampled image
+    gate_radius_px: float = 8.0  # descriptor search radius after the coarse alignment
+    line_angle_gate_deg: float = 5.0  # platform.md: 5 deg gate on predicted orientation
+    point_ratio: float = 0.85  # ratio test among the candidates inside the gate
+    line_hamming_max: int = 90  # of 256 bits
+    point_distance_max: float = 350.0  # L2 SIFT distance
+    endpoint_tolerance_px: float = 3.0  # along-line gap under which two endpoints are one tie
+    border_margin_px: float = 4.0  # endpoints this close to the border are cut, not corners
+    feature_height_m: float = 1.0  # mean height of the matched features above the ground
+    # Relative prior error between two overlapping images: GNSS errors are mostly a common
+    # offset (platform.md: ~0.3 m after removing it) and attitude errors a slow bias, so the
+    # error of the predicted displacement is far below the priors' absolute sigmas. One sigma,
+    # per image pair.
+    relative_position_sigma_m: float = 0.5
+    relative_attitude_sigma_deg: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_range(self, 'search_radius_min_px', 0.0)
+        check_range(self, 'search_radius_max_px', 1.0)
+        check_range(self, 'align_scale', 0.1, 1.0)
+        check_range(self, 'gate_radius_px', 0.5, 200.0)
+        check_range(self, 'line_angle_gate_deg', 0.1, 90.0)
+        check_range(self, 'point_ratio', 0.0, 1.0, low_open=True)
+        check_range(self, 'line_hamming_max', 0, 256)
+        check_range(self, 'point_distance_max', 0.0, low_open=True)
+        check_range(self, 'endpoint_tolerance_px', 0.0, low_open=True)
+        check_range(self, 'border_margin_px', 0.0)
+        check_range(self, 'feature_height_m', -50.0, 50.0)
+        check_range(self, 'relative_position_sigma_m', 0.0, 100.0, low_open=True)
+        check_range(self, 'relative_attitude_sigma_deg', 0.0, 30.0, low_open=True)
+
+
+@dataclass(frozen=True)
+class FrontendConfig:
+    """The whole matching front end. mode='sift_baseline' is the paper's SIFT row: SIFT on all
+    blocks, ratio test + MAGSAC, no lines, no prior gate, no criteria (neighbours still chosen
+    by footprint overlap)."""
+
+    mode: str = 'point_line'
+    blocks: BlockConfig = BlockConfig()
+    lines: LineConfig = LineConfig()
+    points: PointConfig = PointConfig()
+    neighbours: NeighbourConfig = NeighbourConfig()
+    matching: MatchConfig = MatchConfig()
+    criteria: CriteriaConfig = CriteriaConfig()
+    baseline_ratio: float = 0.8  # Lowe's ratio for the baseline
+    baseline_magsac_px: float = 3.0
+
+    def __post_init__(self) -> None:
+        check_choice(self, 'mode', ('point_line', 'sift_baseline'))
+        check_range(self, 'baseline_ratio', 0.0, 1.0, low_open=True)
+        check_range(self, 'baseline_magsac_px', 0.1, 100.0)
 
 
 def replace(config: Any, **changes: Any) -> Any:
@@ -77,7 +229,8 @@ def replace(config: Any, **changes: Any) -> Any:
     return dataclasses.replace(config, **changes)
 
 
-__all__ = ['BlockConfig', 'CriteriaConfig', 'check_choice', 'check_range', 'field', 'flatten',
+__all__ = ['BlockConfig', 'CriteriaConfig', 'FrontendConfig', 'LineConfig', 'MatchConfig',
+           'NeighbourConfig', 'PointConfig', 'check_choice', 'check_range', 'field', 'flatten',
            'replace', 'unflatten']
 
 
@@ -191,6 +344,9 @@ class SmootherConfig:
     cauchy_k_sigma: float = 2.0  # Cauchy kernel width in sigmas (held to 20 % outliers, platform)
     gnss_sigma_scale: float = 1.0  # times the fix's sigma; GNSS error is correlated: keep >= 1
     gnss_sigma_min_m: float = 0.5  # floor of the GNSS position sigma per axis
+    gnss_increment_sigma_m: float = 0.15  # difference of consecutive fixes, east/north
+    gnss_increment_sigma_up_m: float = 0.3  # ... and up (white noise x sqrt 2 + wander step)
+    gnss_increment_max_gap_s: float = 10.0  # fixes farther apart share less of their error
     attitude_sigma_min_deg: float = 0.2  # floor of the attitude prior sigma
     landmark_prior_sigma_m: float = 30.0  # weak prior on each tie point: no rank-deficient 2-views
     min_triangulation_angle_deg: float = 1.5  # largest ray angle of a track to triangulate it
@@ -210,6 +366,8 @@ class SmootherConfig:
 
     def __post_init__(self) -> None:
         for name in ('pixel_sigma_px', 'cauchy_k_sigma', 'gnss_sigma_min_m',
+                     'gnss_increment_sigma_m', 'gnss_increment_sigma_up_m',
+                     'gnss_increment_max_gap_s',
                      'attitude_sigma_min_deg', 'landmark_prior_sigma_m',
                      'max_triangulation_error_px', 'bootstrap_triangulation_error_px',
                      'resection_ransac_px', 'resection_max_offset_m',

@@ -1,0 +1,299 @@
+"""The matching front end: one image in, tie-point observations with stable track ids out.
+
+Composition of the stages, in the paper's order (figure 2): block classification, line features
+on PV blocks and point features on background blocks, neighbour selection by footprint overlap
+(coverage criterion), prior-guided pair matching, the line criteria (length, slope, coordinate
+difference), the endpoint cut, the reprojection criterion with a refined pose, and tracks.
+
+``FrontendConfig(mode='sift_baseline')`` is the paper's SIFT row for comparison: SIFT on every
+block, nearest neighbour with Lowe's ratio test and a MAGSAC fundamental matrix per pair, no
+lines, no prior gate and no criteria (neighbours are still chosen by footprint overlap, so both
+modes see the same pairs).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from . import criteria as crit
+from .blocks import classify_blocks, feature_image
+from .config import FrontendConfig
+from .geometry import CameraIntrinsics, CameraPose, apply_homography
+from .lines import LineFeatures, detect_lines
+from .matching import PairMatches, match_pair, prior_sigma_px
+from .neighbours import StripTracker, predicted_footprint, select_neighbours
+from .points import PointFeatures, detect_points
+from .tracks import TrackBook, TrackObservation
+from .types import Frame, FrameStats, NeighbourStats, PosePrior, TieKind
+
+__all__ = ['Frontend', 'FrontendOutput', 'TrackObservation']
+
+
+@dataclass(frozen=True)
+class FrontendOutput:
+    """What one image added: its stats and the new observations (see ``Frontend.process``)."""
+
+    stamp_ns: int
+    stats: FrameStats
+    observations: tuple[TrackObservation, ...]
+
+
+@dataclass
+class _Stored:
+    """A window image: what later images are matched against."""
+
+    stamp_ns: int
+    intrinsics: CameraIntrinsics
+    prior: PosePrior
+    gray: np.ndarray
+    points: PointFeatures
+    lines: LineFeatures
+    strip_id: int
+    turn: bool
+
+
+@dataclass(frozen=True)
+class _Ties:
+    """Accepted ties of one pair: keys and pixels in the stored (a) and new (b) image."""
+
+    keys_a: list
+    keys_b: list
+    uv_a: np.ndarray
+    uv_b: np.ndarray
+    kinds: list
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+class Frontend:
+    """Stateful matcher over a sliding window of images (not thread-safe: one caller)."""
+
+    def __init__(self, config: FrontendConfig = FrontendConfig()) -> None:
+        self._config = config
+        self._window: OrderedDict[int, _Stored] = OrderedDict()
+        self._tracks = TrackBook()
+        self._strips = StripTracker(config.neighbours, config.criteria)
+
+    @property
+    def config(self) -> FrontendConfig:
+        return self._config
+
+    @property
+    def window_stamps(self) -> tuple[int, ...]:
+        return tuple(self._window)
+
+    def forget(self, stamp_ns: int) -> None:
+        """Drop an image from the window (its tracks keep their ids; it gets no new matches)."""
+        self._window.pop(stamp_ns, None)
+        self._tracks.forget(stamp_ns)
+
+    def process(self, frame: Frame, *, ground_height_m: float,
+                refined_poses: Mapping[int, CameraPose] | None = None) -> FrontendOutput:
+        """Classify, extract, select neighbours, match, apply criteria, extend tracks.
+
+        frame: image + intrinsics + GNSS/attitude prior. ground_height_m: mean ground height (ENU
+        up, m). refined_poses: current estimates of earlier images by stamp_ns, used instead of
+        their priors for prediction and the reprojection criterion. Never raises for bad images:
+        they give no observations, counted stats and ``stats.error`` set when a stage failed.
+        """
+        stats = FrameStats(stamp_ns=int(frame.stamp_ns))
+        t_start = time.perf_counter()
+        try:
+            observations = self._process(frame, stats, float(ground_height_m),
+                                         refined_poses or {})
+        except Exception as exc:  # the contract: a bad frame is a counted drop, never a raise
+            stats.error = f'{type(exc).__name__}: {exc}'
+            observations = []
+        stats.tie_observations = sum(1 for o in observations if o.stamp_ns == stats.stamp_ns)
+        stats.time_total_ms = _ms(t_start)
+        return FrontendOutput(stats.stamp_ns, stats, tuple(observations))
+
+    # ------------------------------------------------------------------------------------------
+
+    def _extract(self, frame: Frame, stats: FrameStats) -> tuple[np.ndarray, PointFeatures,
+                                                                 LineFeatures]:
+        cfg = self._config
+        t0 = time.perf_counter()
+        gray = feature_image(frame.image, frame.encoding, cfg.blocks)
+        if cfg.mode == 'sift_baseline':
+            stats.time_blocks_ms = _ms(t0)
+            t0 = time.perf_counter()
+            points = detect_points(gray, None, cfg.points)
+            stats.time_points_ms = _ms(t0)
+            stats.points_detected = len(points)
+            return gray, points, LineFeatures.empty()
+        blocks = classify_blocks(frame.image, frame.encoding, gray, cfg.blocks)
+        stats.pv_blocks, stats.background_blocks = blocks.pv_blocks, blocks.background_blocks
+        stats.time_blocks_ms = _ms(t0)
+        t0 = time.perf_counter()
+        lines = detect_lines(gray, blocks.line_mask, cfg.lines)
+        stats.time_lines_ms = _ms(t0)
+        t0 = time.perf_counter()
+        points = detect_points(gray, blocks.point_mask, cfg.points)
+        stats.time_points_ms = _ms(t0)
+        stats.lines_detected, stats.points_detected = len(lines), len(points)
+        return gray, points, lines
+
+    def _pose_of(self, stored: _Stored, refined: Mapping[int, CameraPose]) -> CameraPose:
+        return refined.get(stored.stamp_ns, stored.prior.pose)
+
+    def _process(self, frame: Frame, stats: FrameStats, ground_height_m: float,
+                 refined: Mapping[int, CameraPose]) -> list[TrackObservation]:
+        cfg = self._config
+        gray, points, lines = self._extract(frame, stats)
+        pose_b = frame.prior.pose
+        strip_id, turn = self._strips.update(pose_b.yaw_deg())
+        stats.strip_end_turn = turn
+        new = _Stored(int(frame.stamp_ns), frame.intrinsics, frame.prior, gray, points, lines,
+                      strip_id, turn)
+        footprint = predicted_footprint(pose_b, frame.intrinsics, ground_height_m)
+        candidates = [(s.stamp_ns, predicted_footprint(self._pose_of(s, refined), s.intrinsics,
+                                                       ground_height_m), s.strip_id)
+                      for s in self._window.values() if s.stamp_ns != new.stamp_ns]
+        choices, rejected = select_neighbours(footprint, strip_id, candidates, cfg.neighbours,
+                                              cfg.criteria)
+        stats.rejected_footprint_overlap = rejected
+        self._tracks.add_image(new.stamp_ns)
+        observations: list[TrackObservation] = []
+        for choice in choices:
+            old = self._window[choice.stamp_ns]
+            nstats = NeighbourStats(choice.stamp_ns, choice.overlap, matched=True)
+            stats.neighbours.append(nstats)
+            pose_a = self._pose_of(old, refined)
+            if cfg.mode == 'sift_baseline':
+                ties = self._baseline_pair(old, new, stats, nstats)
+            else:
+                ties = self._pair(old, new, pose_a, pose_b, ground_height_m, stats, nstats)
+            for ka, kb, ua, ub, kind in zip(ties.keys_a, ties.keys_b, ties.uv_a, ties.uv_b,
+                                            ties.kinds):
+                observations.extend(self._tracks.link(old.stamp_ns, ka, tuple(ua), new.stamp_ns,
+                                                      kb, tuple(ub), kind))
+        self._window[new.stamp_ns] = new
+        while len(self._window) > cfg.neighbours.window_images:
+            self.forget(next(iter(self._window)))
+        return observations
+
+    def _pair(self, old: _Stored, new: _Stored, pose_a: CameraPose, pose_b: CameraPose,
+              ground_height_m: float, stats: FrameStats,
+              nstats: NeighbourStats) -> _Ties:
+        cfg, cc = self._config, self._config.criteria
+        t0 = time.perf_counter()
+        mc = cfg.matching
+        sigma = prior_sigma_px(pose_a, pose_b, new.intrinsics, ground_height_m,
+                               mc.relative_position_sigma_m, mc.relative_attitude_sigma_deg)
+        m = match_pair(old.points, old.lines, old.gray, new.points, new.lines, new.gray,
+                       pose_a=pose_a, pose_b=pose_b, intrinsics_a=old.intrinsics,
+                       intrinsics_b=new.intrinsics, ground_height_m=ground_height_m,
+                       sigma_px=sigma, config=cfg.matching)
+        stats.time_matching_ms += _ms(t0)
+        t0 = time.perf_counter()
+        nstats.candidate_line_matches = len(m.lines)
+        nstats.candidate_point_matches = len(m.points)
+        stats.candidate_matches += len(m.lines) + len(m.points)
+        lp = self._line_criteria(old, new, m, stats)
+        pp = self._point_criteria(old, new, m, stats)
+        li, end, uva_l, uvb_l = crit.endpoint_ties(
+            old.lines, new.lines, lp, m.h_ab, old.intrinsics, new.intrinsics,
+            cfg.matching.endpoint_tolerance_px, cfg.matching.border_margin_px)
+        uv_a = np.vstack([uva_l, old.points.uv_px[pp[:, 0]]])
+        uv_b = np.vstack([uvb_l, new.points.uv_px[pp[:, 1]]])
+        line_height = ground_height_m + cfg.matching.feature_height_m
+        heights = np.concatenate([np.full(len(li), line_height),
+                                  np.full(len(pp), ground_height_m)])
+        keep = np.ones(len(uv_a), bool)
+        if cc.use_reprojection and len(uv_a):
+            keep, _ = crit.reprojection_ok(
+                pose_a, pose_b, old.intrinsics, new.intrinsics, uv_a, uv_b, heights,
+                error_max_px=cc.reprojection_error_max_px, ground_height_m=ground_height_m,
+                below_m=cc.height_below_ground_max_m, above_m=cc.height_above_ground_max_m)
+            stats.rejected_reprojection += int((~keep).sum())
+        keys_a = [('l', int(lp[i, 0]), int(e)) for i, e in zip(li, end)] + \
+            [('p', int(i)) for i in pp[:, 0]]
+        keys_b = [('l', int(lp[i, 1]), int(e)) for i, e in zip(li, end)] + \
+            [('p', int(j)) for j in pp[:, 1]]
+        kinds = [TieKind.LINE_START if e == 0 else TieKind.LINE_END for e in end] + \
+            [TieKind.POINT] * len(pp)
+        idx = np.nonzero(keep)[0]
+        nstats.accepted_line_matches = int(len(np.unique(li[keep[:len(li)]])))
+        nstats.accepted_point_matches = int(keep[len(li):].sum())
+        stats.time_criteria_ms += _ms(t0)
+        return _Ties([keys_a[i] for i in idx], [keys_b[i] for i in idx], uv_a[idx], uv_b[idx],
+                     [kinds[i] for i in idx])
+
+    def _line_criteria(self, old: _Stored, new: _Stored, m: PairMatches,
+                       stats: FrameStats) -> np.ndarray:
+        cc = self._config.criteria
+        pairs = m.lines
+        if len(pairs) == 0:
+            return pairs
+        if cc.use_length:
+            ok = crit.length_ok(old.lines, new.lines, pairs, cc.length_ratio_max)
+            stats.rejected_length += int((~ok).sum())
+            pairs = pairs[ok]
+        if cc.use_slope and crit.slope_applies(old.prior.pose.yaw_deg(), new.prior.pose.yaw_deg(),
+                                               old.turn or new.turn, cc.slope_difference_max):
+            ok = crit.slope_ok(old.lines, new.lines, pairs, cc.slope_difference_max)
+            stats.rejected_slope += int((~ok).sum())
+            pairs = pairs[ok]
+        if cc.use_coordinate_difference and len(pairs):
+            sa = old.lines.segments_px[pairs[:, 0]]
+            mapped = apply_homography(m.h_ab, sa.reshape(-1, 2)).reshape(-1, 4)
+            sb = new.lines.segments_px[pairs[:, 1]]
+            d = sb[:, 2:] - sb[:, :2]
+            n = np.stack([-d[:, 1], d[:, 0]], axis=1) / np.maximum(
+                np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+            mid = 0.5 * (mapped[:, :2] + mapped[:, 2:])
+            resid = np.einsum('ij,ij->i', mid - sb[:, :2], n)
+            ok = crit.coordinate_difference_ok(resid, cc.coordinate_difference_sigmas,
+                                               cc.coordinate_difference_floor_px)
+            stats.rejected_coordinate_difference += int((~ok).sum())
+            pairs = pairs[ok]
+        return pairs
+
+    def _point_criteria(self, old: _Stored, new: _Stored, m: PairMatches,
+                        stats: FrameStats) -> np.ndarray:
+        cc = self._config.criteria
+        pairs = m.points
+        if cc.use_coordinate_difference and len(pairs):
+            resid = new.points.uv_px[pairs[:, 1]] - apply_homography(
+                m.h_ab_points, old.points.uv_px[pairs[:, 0]])
+            ok = crit.coordinate_difference_ok(resid, cc.coordinate_difference_sigmas,
+                                               cc.coordinate_difference_floor_px)
+            stats.rejected_coordinate_difference += int((~ok).sum())
+            pairs = pairs[ok]
+        return pairs
+
+    def _baseline_pair(self, old: _Stored, new: _Stored, stats: FrameStats,
+                       nstats: NeighbourStats) -> _Ties:
+        cfg = self._config
+        t0 = time.perf_counter()
+        pairs = np.zeros((0, 2), int)
+        if len(old.points) >= 2 and len(new.points) >= 2:
+            knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(new.points.descriptors.astype(np.float32),
+                                                      old.points.descriptors.astype(np.float32),
+                                                      k=2)
+            good = [(m[0].trainIdx, m[0].queryIdx) for m in knn
+                    if len(m) == 2 and m[0].distance < cfg.baseline_ratio * m[1].distance]
+            pairs = np.array(good, dtype=int).reshape(-1, 2)
+        stats.candidate_matches += len(pairs)
+        nstats.candidate_point_matches = len(pairs)
+        if len(pairs) >= 8:
+            _, inl = cv2.findFundamentalMat(old.points.uv_px[pairs[:, 0]],
+                                            new.points.uv_px[pairs[:, 1]], cv2.USAC_MAGSAC,
+                                            cfg.baseline_magsac_px, 0.999, 2000)
+            pairs = pairs[inl.ravel() > 0] if inl is not None else pairs[:0]
+        else:
+            pairs = pairs[:0]
+        nstats.accepted_point_matches = len(pairs)
+        stats.time_matching_ms += _ms(t0)
+        return _Ties([('p', int(i)) for i in pairs[:, 0]], [('p', int(j)) for j in pairs[:, 1]],
+                     old.points.uv_px[pairs[:, 0]], new.points.uv_px[pairs[:, 1]],
+                     [TieKind.POINT] * len(pairs))

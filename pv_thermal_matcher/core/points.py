@@ -1,0 +1,79 @@
+"""Point features of the background blocks: SIFT (paper 2.3).
+
+Descriptors are stored as uint8 (OpenCV's SIFT values are integers clipped to 0..255), a quarter
+of the float32 memory, which keeps the sliding window small.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .config import PointConfig
+
+
+@dataclass(frozen=True)
+class PointFeatures:
+    """Keypoints (N, 2) float64 pixels (OpenCV convention) and SIFT descriptors (N, 128) uint8."""
+
+    uv_px: np.ndarray
+    descriptors: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.uv_px)
+
+    @staticmethod
+    def empty() -> PointFeatures:
+        return PointFeatures(np.zeros((0, 2)), np.zeros((0, 128), np.uint8))
+
+
+_SIFT: dict[tuple, cv2.SIFT] = {}
+
+
+def _sift(config: PointConfig) -> cv2.SIFT:
+    key = (config.max_points, config.contrast_threshold, config.edge_threshold)
+    if key not in _SIFT:
+        _SIFT[key] = cv2.SIFT_create(nfeatures=config.max_points,
+                                     contrastThreshold=config.contrast_threshold,
+                                     edgeThreshold=config.edge_threshold)
+    return _SIFT[key]
+
+
+def detect_points(gray: np.ndarray, mask: np.ndarray | None = None,
+                  config: PointConfig = PointConfig()) -> PointFeatures:
+    """SIFT keypoints and descriptors of ``gray`` (H, W) uint8 inside ``mask`` (H, W) uint8.
+
+    With ``config.scale`` != 1 SIFT runs on the resized image and keypoints are scaled back.
+    Only the mask's bounding box is processed, so a mostly-PV image costs little.
+    """
+    if config.max_points == 0 or gray.size == 0 or int(gray.max()) == int(gray.min()):
+        return PointFeatures.empty()
+    if mask is not None:
+        if not mask.any():
+            return PointFeatures.empty()
+        rows, cols = np.nonzero(mask.any(axis=1))[0], np.nonzero(mask.any(axis=0))[0]
+        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    else:
+        r0, r1, c0, c1 = 0, gray.shape[0], 0, gray.shape[1]
+    crop = gray[r0:r1, c0:c1]
+    sub_mask = None if mask is None else mask[r0:r1, c0:c1]
+    s = config.scale
+    if s != 1.0:
+        size = (max(8, round(crop.shape[1] * s)), max(8, round(crop.shape[0] * s)))
+        crop = cv2.resize(crop, size, interpolation=cv2.INTER_AREA)
+        if sub_mask is not None:
+            sub_mask = cv2.resize(sub_mask, size, interpolation=cv2.INTER_NEAREST)
+    if min(crop.shape) < 16:
+        return PointFeatures.empty()
+    keypoints, desc = _sift(config).detectAndCompute(crop, sub_mask)
+    if desc is None or len(keypoints) == 0:
+        return PointFeatures.empty()
+    uv = np.array([k.pt for k in keypoints], dtype=np.float64)
+    # Pixel centres at integers: scaling maps centre to centre.
+    if s != 1.0:
+        factor = np.array([crop.shape[1] / (c1 - c0), crop.shape[0] / (r1 - r0)])
+        uv = (uv + 0.5) / factor - 0.5
+    uv += (c0, r0)
+    return PointFeatures(uv, np.clip(np.rint(desc), 0, 255).astype(np.uint8))

@@ -1,0 +1,92 @@
+"""Chaining pair matches into tracks with stable ids.
+
+A track is one ground point (a SIFT point, or a panel corner cut from matched line endpoints) seen
+in several images. A feature is identified in its image by a key: ``('p', index)`` for a point,
+``('l', index, end)`` for a line endpoint (end 0 = start, 1 = end of the directed segment).
+
+Rules that keep ids stable and tracks clean (one wrong link spoils a whole track, platform.md):
+
+* a match extends the stored feature's track to the new image, or starts a new track with both
+  observations when the stored feature has none;
+* a track never gets two observations in one image, and each (track, image) is recorded once;
+* tracks are never merged: when the new feature already belongs to another track, the match is
+  dropped (counted), so an id once published never changes meaning.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .types import TieKind
+
+FeatureKey = tuple
+
+
+@dataclass(frozen=True)
+class TrackObservation:
+    """One observation of a track in one image, pixel in OpenCV convention."""
+
+    track_id: int
+    kind: TieKind
+    stamp_ns: int
+    u_px: float
+    v_px: float
+
+
+class TrackBook:
+    """Per-image feature -> track assignments for the images in the window."""
+
+    def __init__(self, first_id: int = 0) -> None:
+        self._next_id = first_id
+        self._by_image: dict[int, dict[FeatureKey, int]] = {}
+        self._tracks_in_image: dict[int, set[int]] = {}
+        self.conflicts = 0
+
+    def add_image(self, stamp_ns: int) -> None:
+        self._by_image.setdefault(stamp_ns, {})
+        self._tracks_in_image.setdefault(stamp_ns, set())
+
+    def forget(self, stamp_ns: int) -> None:
+        self._by_image.pop(stamp_ns, None)
+        self._tracks_in_image.pop(stamp_ns, None)
+
+    def track_of(self, stamp_ns: int, key: FeatureKey) -> int | None:
+        return self._by_image.get(stamp_ns, {}).get(key)
+
+    def __len__(self) -> int:
+        return len(self._by_image)
+
+    def link(self, old_stamp: int, old_key: FeatureKey, old_uv: tuple[float, float],
+             new_stamp: int, new_key: FeatureKey, new_uv: tuple[float, float],
+             kind: TieKind) -> list[TrackObservation]:
+        """Record a match between a stored image's feature and the new image's feature.
+
+        Returns the observations this adds (none, one, or two for a new track).
+        """
+        old_map = self._by_image.get(old_stamp)
+        if old_map is None:
+            return []
+        self.add_image(new_stamp)
+        new_map = self._by_image[new_stamp]
+        new_tracks = self._tracks_in_image[new_stamp]
+        existing_new = new_map.get(new_key)
+        track = old_map.get(old_key)
+        if existing_new is not None:
+            if existing_new != track:
+                self.conflicts += 1
+            return []
+        if track is not None:
+            if track in new_tracks:
+                self.conflicts += 1
+                return []
+            new_map[new_key] = track
+            new_tracks.add(track)
+            return [TrackObservation(track, kind, new_stamp, float(new_uv[0]), float(new_uv[1]))]
+        track = self._next_id
+        self._next_id += 1
+        old_map[old_key] = track
+        self._tracks_in_image[old_stamp].add(track)
+        new_map[new_key] = track
+        new_tracks.add(track)
+        return [TrackObservation(track, kind, old_stamp, float(old_uv[0]), float(old_uv[1])),
+                TrackObservation(track, kind, new_stamp, float(new_uv[0]), float(new_uv[1]))]
