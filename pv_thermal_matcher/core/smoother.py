@@ -128,6 +128,24 @@ def _project(rotations: np.ndarray, centres: np.ndarray, cal: np.ndarray,
     return np.stack([u, v], axis=1), depth
 
 
+def _increment_error(delta_enu_m: np.ndarray):
+    """CustomFactor error of two poses: (t_j - t_i) - delta in ENU, with its Jacobians (a
+    translation perturbation of a Pose3 is in its body frame: d t = R d xi_t)."""
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list | None
+              ) -> np.ndarray:
+        keys = this.keys()
+        pi, pj = values.atPose3(keys[0]), values.atPose3(keys[1])
+        if jacobians is not None:
+            ji = np.zeros((3, 6))
+            ji[:, 3:] = -pi.rotation().matrix()
+            jj = np.zeros((3, 6))
+            jj[:, 3:] = pj.rotation().matrix()
+            jacobians[0] = ji
+            jacobians[1] = jj
+        return pj.translation() - pi.translation() - delta_enu_m
+    return error
+
+
 def post_adjustment_inliers(residuals_px: np.ndarray, *, factor: float, min_px: float,
                             max_rounds: int) -> np.ndarray:
     """The paper's 2.2.3 criterion: boolean mask (N,) of residual norms (N,) in pixels that stay.
@@ -193,19 +211,23 @@ class Smoother:
                    active_only: bool = True) -> tuple[TiePoint, ...]:
         """Tracks with their active observations (raw pixels) and adjusted positions."""
         ids = self._tracks.keys() if track_ids is None else track_ids
+        tracks = [(tid, self._tracks[tid]) for tid in ids if tid in self._tracks]
+        pairs = [(tid, k) for tid, t in tracks if t.point is not None
+                 for k, a in enumerate(t.active) if a]
+        sq = self._residual_norms(pairs) ** 2
+        sums: dict[int, list[float]] = {}
+        for (tid, _), r2 in zip(pairs, sq):
+            acc = sums.setdefault(tid, [0.0, 0.0])
+            acc[0] += r2
+            acc[1] += 1.0
         out = []
-        for tid in ids:
-            t = self._tracks.get(tid)
-            if t is None:
-                continue
+        for tid, t in tracks:
             keep = [k for k, a in enumerate(t.active) if a or not active_only]
             if not keep:
                 continue
             obs = tuple(Observation(self._cams[t.cams[k]].stamp_ns, *t.raw[k]) for k in keep)
-            rms = float('nan')
-            if t.point is not None:
-                res = self._residuals(tid, [k for k, a in enumerate(t.active) if a])
-                rms = float(np.sqrt(np.mean(res ** 2))) if len(res) else float('nan')
+            acc = sums.get(tid)
+            rms = math.sqrt(acc[0] / acc[1]) if acc else float('nan')
             out.append(TiePoint(tid, t.kind, obs, None if t.point is None else t.point.copy(),
                                 rms))
         return tuple(out)
@@ -399,9 +421,27 @@ class Smoother:
         res[~(depth > 0)] = np.inf
         return res
 
-    def _residuals(self, tid: int, ks: list[int]) -> np.ndarray:
-        t = self._tracks[tid]
-        return self._residuals_at(t, ks, t.point) if ks else np.zeros(0)
+    def _residual_norms(self, pairs: list[tuple[int, int]]) -> np.ndarray:
+        """Reprojection residual norms (N,) in pixels of (track id, observation index) pairs at
+        the current poses and points; inf behind a camera."""
+        if not pairs:
+            return np.zeros(0)
+        cam_idx = np.array([self._tracks[tid].cams[k] for tid, k in pairs])
+        used = np.unique(cam_idx)
+        lut = np.full(len(self._cams), -1)
+        lut[used] = np.arange(len(used))
+        rot = np.array([self._cams[c].pose.rotation().matrix() for c in used])
+        cen = np.array([self._cams[c].pose.translation() for c in used])
+        cal = np.array([[self._cams[c].intrinsics.fx_px, self._cams[c].intrinsics.fy_px,
+                         self._cams[c].intrinsics.cx_px, self._cams[c].intrinsics.cy_px]
+                        for c in used])
+        j = lut[cam_idx]
+        pts = np.array([self._tracks[tid].point for tid, _ in pairs])
+        meas = np.array([self._tracks[tid].uv[k] for tid, k in pairs])
+        uv, depth = _project(rot[j], cen[j], cal[j], pts)
+        res = np.linalg.norm(uv - meas, axis=1)
+        res[~(depth > 0)] = np.inf
+        return res
 
     # ------------------------------------------------------------------------------------------
     # Adjustments
@@ -414,7 +454,8 @@ class Smoother:
         free = list(range(max(0, n - self.config.window_images), n))
         tids = sorted({tid for ci in free for tid in self._cams[ci].tracks
                        if self._tracks[tid].point is not None})
-        self._solve(free, tids, up, wide=wide, max_iterations=self.config.window_max_iterations)
+        self._solve(free, tids, up, wide=wide, max_iterations=self.config.window_max_iterations,
+                    resolve=False)
 
     def refine(self) -> SmootherUpdate:
         """Global batch LM over every image and tie point, from the incremental solution, with
@@ -429,7 +470,8 @@ class Smoother:
         self._triangulate([tid for tid, t in self._tracks.items() if t.point is None], up)
         tids = sorted(tid for tid, t in self._tracks.items() if t.point is not None)
         free = sorted({ci for tid in tids for ci in self._tracks[tid].active_cams()})
-        self._solve(free, tids, up, wide=False, max_iterations=self.config.global_max_iterations)
+        self._solve(free, tids, up, wide=False, max_iterations=self.config.global_max_iterations,
+                    resolve=True)
         up.time_ms = (time.perf_counter() - t0) * 1e3
         return up
 
@@ -449,6 +491,7 @@ class Smoother:
             rot_sig = math.radians(max(cam.prior.attitude_sigma_deg, cfg.attitude_sigma_min_deg))
             graph.add(gtsam.PoseRotationPrior3D(X(ci), gtsam.Rot3(cam.prior.pose.enu_from_optical),
                                                 gtsam.noiseModel.Isotropic.Sigma(3, rot_sig)))
+        self._add_gnss_increments(graph, free, free_set)
         noise = self._pixel_noise_wide if wide else self._pixel_noise
         fixed: dict[int, gtsam.PinholeCameraCal3_S2] = {}
         used: list[tuple[int, int]] = []  # (track id, observation index) per projection
@@ -473,6 +516,35 @@ class Smoother:
                                                                L(tid)))
                 used.append((tid, k))
         return graph, values, used
+
+    def _add_gnss_increments(self, graph: gtsam.NonlinearFactorGraph, free: list[int],
+                             free_set: set[int]) -> None:
+        """Consecutive GNSS fixes share most of their error (offset, slow wander): their
+        difference is accurate to the white noise. Two free images get a factor on their
+        position difference; a free image next to a fixed one gets a GPS factor at the fixed
+        one's position plus the GNSS difference. This holds the block's scale and shape where a
+        window (or a strip) has little else to hold them."""
+        cfg = self.config
+        gap_ns = cfg.gnss_increment_max_gap_s * 1e9
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(
+            [cfg.gnss_increment_sigma_m, cfg.gnss_increment_sigma_m,
+             cfg.gnss_increment_sigma_up_m]))
+        for ci in free:
+            for cj in (ci - 1, ci + 1):
+                if not 0 <= cj < len(self._cams):
+                    continue
+                a, b = self._cams[min(ci, cj)], self._cams[max(ci, cj)]
+                if b.stamp_ns - a.stamp_ns > gap_ns:
+                    continue
+                delta = b.prior.pose.position_enu_m - a.prior.pose.position_enu_m
+                if cj in free_set:
+                    if cj == ci + 1:
+                        graph.add(gtsam.CustomFactor(noise, [X(ci), X(cj)],
+                                                     _increment_error(delta)))
+                elif self._cams[cj].aligned:
+                    at = self._cams[cj].pose.translation()
+                    graph.add(gtsam.GPSFactor(X(ci), at + delta if cj < ci else at - delta,
+                                              noise))
 
     def _optimize(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
                   max_iterations: int) -> tuple[gtsam.Values | None, list[tuple[int, int]]]:
@@ -504,7 +576,10 @@ class Smoother:
         return None, []
 
     def _solve(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
-               max_iterations: int) -> None:
+               max_iterations: int, resolve: bool) -> None:
+        """Optimise, write back, reject (paper 2.2.3) and, when ``resolve``, solve again without
+        the rejected observations. A window does not re-solve: the Cauchy kernel has already
+        discounted what is rejected, and the next window adjusts those tie points again."""
         result, used = self._optimize(free, tids, up, wide=wide, max_iterations=max_iterations)
         if result is None:
             self._update_aligned(free)
@@ -519,10 +594,10 @@ class Smoother:
                 return
         self._write_back(result, free, used)
         rejected = self._reject(used, up)
-        if rejected:
+        if rejected and resolve:
             # Tie points lost observations: solve once more without them (tie points updated).
             result, used = self._optimize(free, tids, up, wide=False,
-                                          max_iterations=max(2, max_iterations // 2))
+                                          max_iterations=max_iterations)
             if result is not None:
                 self._write_back(result, free, used)
         self._update_aligned(free)
@@ -539,16 +614,7 @@ class Smoother:
 
     def _reject(self, used: list[tuple[int, int]], up: SmootherUpdate) -> int:
         """Post-adjustment criterion on the observations of the last solve; returns the count."""
-        cams = [self._cams[self._tracks[tid].cams[k]] for tid, k in used]
-        rot = np.array([c.pose.rotation().matrix() for c in cams])
-        cen = np.array([c.pose.translation() for c in cams])
-        cal = np.array([[c.intrinsics.fx_px, c.intrinsics.fy_px, c.intrinsics.cx_px,
-                         c.intrinsics.cy_px] for c in cams])
-        pts = np.array([self._tracks[tid].point for tid, _ in used])
-        meas = np.array([self._tracks[tid].uv[k] for tid, k in used])
-        uv, depth = _project(rot, cen, cal, pts)
-        res = np.linalg.norm(uv - meas, axis=1)
-        res[~(depth > 0)] = np.inf
+        res = self._residual_norms(used)
         cfg = self.config
         keep = post_adjustment_inliers(res, factor=self.rmse_factor,
                                        min_px=cfg.post_adjustment_min_px,

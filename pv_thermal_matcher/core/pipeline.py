@@ -1,0 +1,142 @@
+"""Frame in -> tie points, poses and stats out: the frontend and the smoother composed.
+
+The same object serves the live node, the offline bag processor and the benchmarks, so they
+cannot drift apart. It owns the mean ground height the frontend's footprints and homographies
+use: initialised from the first prior minus the configured flight height above ground, then
+updated from the heights of the triangulated tie points.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import FrontendConfig, SmootherConfig, check_range
+from .errors import ConfigError, InputError, PvThermalError
+from .frontend import Frontend
+from .smoother import Smoother
+from .types import Frame, FrameResult, FrameStats, SurveyResult
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """All stage configs plus the pipeline's own; flattened they are the node's ROS parameters
+    (``frontend.criteria.length_ratio_max``, ``smoother.window_images``, ...)."""
+
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)
+    flight_height_m: float = 40.0  # first image's height above ground: the initial ground height
+    ground_height_update_weight: float = 0.3  # weight of each image's tie-point height estimate
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.frontend, FrontendConfig) or \
+                not isinstance(self.smoother, SmootherConfig):
+            msg = 'PipelineConfig.frontend / .smoother must be FrontendConfig / SmootherConfig'
+            raise ConfigError(msg)
+        check_range(self, 'flight_height_m', 0.0, 10000.0, low_open=True)
+        check_range(self, 'ground_height_update_weight', 0.0, 1.0)
+
+
+def _check_frame(frame: Frame) -> None:
+    """Raise InputError for a frame the smoother cannot take (non-finite or improper prior)."""
+    pose = frame.prior.pose
+    r = pose.enu_from_optical
+    sigma = np.asarray(frame.prior.position_sigma_m, dtype=np.float64).reshape(-1)
+    if not (np.all(np.isfinite(pose.position_enu_m)) and np.all(np.isfinite(r))):
+        msg = f'image {frame.stamp_ns}: prior pose is not finite'
+        raise InputError(msg)
+    if not np.allclose(r.T @ r, np.eye(3), atol=1e-6) or np.linalg.det(r) <= 0:
+        msg = f'image {frame.stamp_ns}: prior rotation is not a proper rotation matrix'
+        raise InputError(msg)
+    if sigma.shape != (3,) or not np.all(np.isfinite(sigma)) or np.any(sigma <= 0) \
+            or not (math.isfinite(frame.prior.attitude_sigma_deg)
+                    and frame.prior.attitude_sigma_deg > 0):
+        msg = f'image {frame.stamp_ns}: prior sigmas must be finite and positive'
+        raise InputError(msg)
+
+
+class Pipeline:
+    """Image by image matching and incremental aerial triangulation; ``finish()`` refines."""
+
+    def __init__(self, config: PipelineConfig = PipelineConfig()) -> None:
+        self.config = config
+        self.frontend = Frontend(config.frontend)
+        self.smoother = Smoother(
+            config.smoother,
+            post_adjustment_rmse_factor=config.frontend.criteria.post_adjustment_rmse_factor)
+        self._stats: dict[int, FrameStats] = {}
+        self._ground_height_m: float | None = None
+        self.errors = 0  # frames that failed and were counted
+
+    @property
+    def ground_height_m(self) -> float | None:
+        """The current mean ground height (ENU up, m); None before the first frame."""
+        return self._ground_height_m
+
+    @property
+    def frame_stats(self) -> tuple[FrameStats, ...]:
+        return tuple(self._stats.values())
+
+    def process(self, frame: Frame) -> FrameResult:
+        """Match one image against its neighbours and update the triangulation.
+
+        Never raises for a bad frame: a PvThermalError is caught, set as ``stats.error``,
+        counted, and the frame contributes nothing (a frame the frontend could not match still
+        enters the smoother with its prior and is reported as not aligned).
+        """
+        t0 = time.perf_counter()
+        stamp = int(frame.stamp_ns)
+        stats = FrameStats(stamp_ns=stamp)
+        tie_points, cameras = (), ()
+        try:
+            if stamp in self._stats:
+                msg = f'image {stamp} was already processed'
+                raise InputError(msg)
+            _check_frame(frame)
+            if self._ground_height_m is None:
+                self._ground_height_m = float(frame.prior.pose.position_enu_m[2]
+                                              - self.config.flight_height_m)
+            refined = {e.stamp_ns: e.pose for e in
+                       self.smoother.camera_estimates(self.frontend.window_stamps) if e.aligned}
+            out = self.frontend.process(frame, ground_height_m=self._ground_height_m,
+                                        refined_poses=refined)
+            stats = out.stats
+            up = self.smoother.add_image(stamp, frame.prior, frame.intrinsics, out.observations)
+            stats.time_smoother_ms = up.time_ms
+            stats.rejected_post_adjustment += up.rejected_post_adjustment
+            stats.aligned = up.aligned
+            self._update_ground_height()
+            tie_points = self.smoother.tie_points(up.tracks)
+            cameras = self.smoother.camera_estimates(up.cameras)
+        except PvThermalError as exc:
+            stats.error = f'{type(exc).__name__}: {exc}'
+            self.errors += 1
+        stats.time_total_ms = (time.perf_counter() - t0) * 1e3
+        self._stats.setdefault(stamp, stats)
+        return FrameResult(stamp, stats, tie_points, cameras)
+
+    def _update_ground_height(self) -> None:
+        h = self.smoother.ground_height_m()
+        if h is None or self._ground_height_m is None:
+            return
+        w = self.config.ground_height_update_weight
+        self._ground_height_m = (1.0 - w) * self._ground_height_m + w * h
+
+    def finish(self) -> SurveyResult:
+        """Global refinement (batch LM over all images and tie points, post-adjustment
+        rejection), then every camera and tie point. The frame stats carry the final
+        ``aligned`` flags and the rejections made against the global solution."""
+        if self.config.smoother.global_refinement and self.smoother.image_count:
+            up = self.smoother.refine()
+            # The global solution judges every observation again: its counts replace the
+            # window counts made against partial solutions.
+            for stamp, stats in self._stats.items():
+                stats.rejected_post_adjustment = up.rejected_by_stamp.get(stamp, 0)
+        cameras = self.smoother.camera_estimates()
+        for cam in cameras:
+            if cam.stamp_ns in self._stats:
+                self._stats[cam.stamp_ns].aligned = cam.aligned
+        return SurveyResult(cameras, self.smoother.tie_points(), tuple(self._stats.values()))
