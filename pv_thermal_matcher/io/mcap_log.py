@@ -231,20 +231,28 @@ class LoggedMessage:
     data: bytes
 
 
-def read_mcap_log(path: str | Path) -> tuple[list[LoggedMessage], bool]:
-    """All messages of an MCAP file in file order, and whether it was complete.
+class LogReadState:
+    """Filled by :func:`iter_mcap_log` while it reads: whether the file ended properly."""
+
+    def __init__(self) -> None:
+        self.complete = False
+        self.error = ''
+
+
+def iter_mcap_log(path: str | Path, state: LogReadState | None = None) -> Iterator[LoggedMessage]:
+    """Messages of an MCAP file in file order, streamed.
 
     Reads sequentially, chunk by chunk, so a file without its summary (writer killed) gives the
-    messages of every complete chunk; a partial trailing record ends the read (complete False).
+    messages of every complete chunk; a partial trailing record ends the read, and ``state``
+    (when given) says whether the file was complete and why not.
     """
     from mcap.exceptions import McapError
     from mcap.records import Channel, DataEnd, Footer, Message, Schema
     from mcap.stream_reader import StreamReader
 
+    state = state or LogReadState()
     schemas: dict[int, str] = {}
     channels: dict[int, tuple[str, int]] = {}
-    out: list[LoggedMessage] = []
-    complete = False
     with Path(path).open('rb') as f:
         try:
             for record in StreamReader(f, validate_crcs=True).records:
@@ -254,13 +262,20 @@ def read_mcap_log(path: str | Path) -> tuple[list[LoggedMessage], bool]:
                     channels[record.id] = (record.topic, record.schema_id)
                 elif isinstance(record, Message):
                     topic, sid = channels[record.channel_id]
-                    out.append(LoggedMessage(topic, schemas.get(sid, ''), record.log_time,
-                                             bytes(record.data)))
+                    yield LoggedMessage(topic, schemas.get(sid, ''), record.log_time,
+                                        bytes(record.data))
                 elif isinstance(record, (DataEnd, Footer)):
-                    complete = True
-        except (McapError, EOFError, ValueError, KeyError, OSError):
-            complete = False
-    return out, complete
+                    state.complete = True
+        except (McapError, EOFError, ValueError, KeyError, OSError) as exc:
+            state.complete = False
+            state.error = f'{type(exc).__name__}: {exc}'
+
+
+def read_mcap_log(path: str | Path) -> tuple[list[LoggedMessage], bool]:
+    """All messages of an MCAP file (see :func:`iter_mcap_log`) and whether it was complete."""
+    state = LogReadState()
+    messages = list(iter_mcap_log(path, state))
+    return messages, state.complete
 
 
 def iter_topic(messages: list[LoggedMessage], topic: str) -> Iterator[LoggedMessage]:

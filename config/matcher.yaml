@@ -1,0 +1,225 @@
+# Parameters of matcher_node, every one with its default. Regenerate with
+#   python -m pv_thermal_matcher.ros.params > config/matcher.yaml
+# Use: matcher_node --ros-args --params-file config/matcher.yaml
+matcher_node:
+  ros__parameters:
+    # frontend.mode (str; see PipelineConfig)
+    frontend.mode: 'point_line'
+    # paper: 100 x 100 px blocks
+    frontend.blocks.block_size_px: 100
+    # paper: mean B <= 64 -> PV (ironbow-like RGB palettes)
+    frontend.blocks.blue_threshold: 64.0
+    # frontend.blocks.mono_rule (str; see PipelineConfig)
+    frontend.blocks.mono_rule: 'otsu'
+    # native units, only for mono_rule='fixed' (e.g. deg C)
+    frontend.blocks.mono_threshold: 45.0
+    # frontend.blocks.mixed_fraction_min (float; see PipelineConfig)
+    frontend.blocks.mixed_fraction_min: 0.08
+    # frontend.blocks.normalise_low_percent (float; see PipelineConfig)
+    frontend.blocks.normalise_low_percent: 1.0
+    # frontend.blocks.normalise_high_percent (float; see PipelineConfig)
+    frontend.blocks.normalise_high_percent: 99.0
+    # hysteresis thresholds on the 8-bit feature image
+    frontend.lines.canny_low: 40.0
+    # frontend.lines.canny_high (float; see PipelineConfig)
+    frontend.lines.canny_high: 120.0
+    # fraction of a segment's samples on (dilated) Canny edges
+    frontend.lines.edge_support_min: 0.6
+    # frontend.lines.min_length_px (float; see PipelineConfig)
+    frontend.lines.min_length_px: 15.0
+    # longest kept: bounds LBD time
+    frontend.lines.max_lines: 600
+    # frontend.points.max_points (int; see PipelineConfig)
+    frontend.points.max_points: 1500
+    # OpenCV default 0.04; thermal ground texture is faint
+    frontend.points.contrast_threshold: 0.02
+    # frontend.points.edge_threshold (float; see PipelineConfig)
+    frontend.points.edge_threshold: 10.0
+    # frontend.points.scale (float; see PipelineConfig)
+    frontend.points.scale: 1.0
+    # images kept for matching (bounds memory); older are forgotten
+    frontend.neighbours.window_images: 120
+    # frontend.neighbours.max_neighbours (int; see PipelineConfig)
+    frontend.neighbours.max_neighbours: 6
+    # reserve this many slots for images of other strips
+    frontend.neighbours.min_cross_strip: 2
+    # heading change that starts a new strip
+    frontend.neighbours.strip_yaw_change_deg: 60.0
+    # frontend.matching.search_radius_min_px (float; see PipelineConfig)
+    frontend.matching.search_radius_min_px: 24.0
+    # frontend.matching.search_radius_max_px (float; see PipelineConfig)
+    frontend.matching.search_radius_max_px: 96.0
+    # coarse alignment on a downsampled image
+    frontend.matching.align_scale: 0.5
+    # descriptor search radius after the coarse alignment
+    frontend.matching.gate_radius_px: 8.0
+    # platform.md: 5 deg gate on predicted orientation
+    frontend.matching.line_angle_gate_deg: 5.0
+    # ratio test among the candidates inside the gate
+    frontend.matching.point_ratio: 0.85
+    # of 256 bits
+    frontend.matching.line_hamming_max: 90
+    # L2 SIFT distance
+    frontend.matching.point_distance_max: 350.0
+    # along-line gap under which two endpoints are one tie
+    frontend.matching.endpoint_tolerance_px: 3.0
+    # endpoints this close to the border are cut, not corners
+    frontend.matching.border_margin_px: 4.0
+    # mean height of the matched features above the ground
+    frontend.matching.feature_height_m: 1.0
+    # frontend.matching.relative_position_sigma_m (float; see PipelineConfig)
+    frontend.matching.relative_position_sigma_m: 0.5
+    # frontend.matching.relative_attitude_sigma_deg (float; see PipelineConfig)
+    frontend.matching.relative_attitude_sigma_deg: 1.0
+    # paper's delta_1: longer/shorter - 1 above this -> rejected
+    frontend.criteria.length_ratio_max: 0.1
+    # paper's delta_2: ||k1| - |k2|| above this -> rejected
+    frontend.criteria.slope_difference_max: 0.2
+    # paper's delta_3 (50 %): pairs below are not matched
+    frontend.criteria.footprint_overlap_min: 0.5
+    # paper's delta_4: forward-intersection reprojection
+    frontend.criteria.reprojection_error_max_px: 3.0
+    # paper 2.2.3: residual > 3 x RMSE -> rejected
+    frontend.criteria.post_adjustment_rmse_factor: 3.0
+    # frontend.criteria.use_length (bool; see PipelineConfig)
+    frontend.criteria.use_length: true
+    # frontend.criteria.use_slope (bool; see PipelineConfig)
+    frontend.criteria.use_slope: true
+    # frontend.criteria.use_coordinate_difference (bool; see PipelineConfig)
+    frontend.criteria.use_coordinate_difference: true
+    # frontend.criteria.use_reprojection (bool; see PipelineConfig)
+    frontend.criteria.use_reprojection: true
+    # frontend.criteria.coordinate_difference_sigmas (float; see PipelineConfig)
+    frontend.criteria.coordinate_difference_sigmas: 3.0
+    # frontend.criteria.coordinate_difference_floor_px (float; see PipelineConfig)
+    frontend.criteria.coordinate_difference_floor_px: 3.0
+    # frontend.criteria.height_below_ground_max_m (float; see PipelineConfig)
+    frontend.criteria.height_below_ground_max_m: 2.0
+    # frontend.criteria.height_above_ground_max_m (float; see PipelineConfig)
+    frontend.criteria.height_above_ground_max_m: 5.0
+    # frontend.criteria.turn_yaw_rate_deg (float; see PipelineConfig)
+    frontend.criteria.turn_yaw_rate_deg: 8.0
+    # Lowe's ratio for the baseline
+    frontend.baseline_ratio: 0.8
+    # frontend.baseline_magsac_px (float; see PipelineConfig)
+    frontend.baseline_magsac_px: 3.0
+    # tie-point measurement sigma
+    smoother.pixel_sigma_px: 1.0
+    # Cauchy kernel width in sigmas (held to 20 % outliers, platform)
+    smoother.cauchy_k_sigma: 2.0
+    # times the fix's sigma; GNSS error is correlated: keep >= 1
+    smoother.gnss_sigma_scale: 1.0
+    # floor of the GNSS position sigma per axis
+    smoother.gnss_sigma_min_m: 0.5
+    # difference of consecutive fixes, east/north
+    smoother.gnss_increment_sigma_m: 0.15
+    # ... and up (white noise x sqrt 2 + wander step)
+    smoother.gnss_increment_sigma_up_m: 0.3
+    # fixes farther apart share less of their error
+    smoother.gnss_increment_max_gap_s: 10.0
+    # floor of the attitude prior sigma
+    smoother.attitude_sigma_min_deg: 0.2
+    # weak prior on each tie point: no rank-deficient 2-views
+    smoother.landmark_prior_sigma_m: 30.0
+    # largest ray angle of a track to triangulate it
+    smoother.min_triangulation_angle_deg: 1.5
+    # reprojection gate of a new tie point (aligned views)
+    smoother.max_triangulation_error_px: 4.0
+    # the same when a view has only its prior pose
+    smoother.bootstrap_triangulation_error_px: 60.0
+    # 2D-3D matches for a resection (PnP RANSAC) of a new image
+    smoother.min_resection_points: 8
+    # PnP RANSAC inlier threshold
+    smoother.resection_ransac_px: 4.0
+    # a resection farther than this from the prior is wrong
+    smoother.resection_max_offset_m: 15.0
+    # ... or rotated more than this from it
+    smoother.resection_max_rotation_deg: 15.0
+    # newest images adjusted together with all their tie points
+    smoother.window_images: 3
+    # LM iterations of a window
+    smoother.window_max_iterations: 6
+    # LM iterations of the global refinement
+    smoother.global_max_iterations: 40
+    # tie observations for an image to count as aligned
+    smoother.min_aligned_observations: 6
+    # never reject residuals below this (pixel noise)
+    smoother.post_adjustment_min_px: 1.5
+    # iterations of the 3 x RMSE rejection (paper 2.2.3)
+    smoother.post_adjustment_max_rounds: 8
+    # run the global LM in finish()
+    smoother.global_refinement: true
+    # first image's height above ground: the initial ground height
+    flight_height_m: 40.0
+    # weight of each image's tie-point height estimate
+    ground_height_update_weight: 0.3
+    # both bracketing fixes within this of the image (5-10 Hz GNSS)
+    sync.gnss_tolerance_s: 0.5
+    # both bracketing attitudes within this (10-50 Hz)
+    sync.attitude_tolerance_s: 0.1
+    # an image waits this long (newest stamp seen) for its GNSS/attitude
+    sync.max_wait_s: 2.0
+    # images waiting for their GNSS/attitude; the oldest is dropped
+    sync.max_pending_images: 8
+    # sigma from NavSatFix covariance when it is known
+    sync.use_fix_covariance: true
+    # one-sigma east/north when the covariance is unknown or unused
+    sync.position_sigma_m: 2.0
+    # one-sigma up when the covariance is unknown or unused
+    sync.position_sigma_up_m: 3.0
+    # one-sigma of the attitude prior (~0.3-1 deg gimbal IMU)
+    sync.attitude_sigma_deg: 1.0
+    # ENU origin: the first accepted fix, or the fields below
+    sync.origin_mode: 'first_fix'
+    # used when origin_mode == 'configured'
+    sync.origin_latitude_deg: 0.0
+    # sync.origin_longitude_deg (float; see SyncConfig)
+    sync.origin_longitude_deg: 0.0
+    # ellipsoidal
+    sync.origin_altitude_m: 0.0
+    # images wait for a camera_info instead of the defaults
+    sync.require_camera_info: false
+    # paper 3.1
+    sync.focal_length_mm: 13.5
+    # paper 3.1
+    sync.pixel_pitch_um: 12.2873
+    # sync.width_px (int; see SyncConfig)
+    sync.width_px: 640
+    # sync.height_px (int; see SyncConfig)
+    sync.height_px: 512
+    # Image; CompressedImage at <topic>/compressed
+    image_topic: 'thermal/image_raw'
+    # raw (Image) or compressed (CompressedImage)
+    image_transport: 'raw'
+    # sensor_msgs/CameraInfo
+    camera_info_topic: 'thermal/camera_info'
+    # sensor_msgs/NavSatFix, ellipsoidal altitude
+    fix_topic: 'gnss/fix'
+    # QuaternionStamped or Vector3Stamped (DJI)
+    attitude_topic: 'thermal/attitude'
+    # quaternion (optical -> ENU) or dji_angles (deg)
+    attitude_source: 'quaternion'
+    # sensor_data (best effort) or reliable for the inputs
+    sensor_qos: 'sensor_data'
+    # subscription history depth of the sensor topics
+    sensor_qos_depth: 50
+    # publisher history depth of the outputs (reliable)
+    output_qos_depth: 10
+    # frame_id of everything in local ENU
+    map_frame: 'map'
+    # frames waiting for the pipeline worker; the oldest is dropped when full
+    queue_size: 4
+    # MCAP log of every published output; empty: no log
+    mcap_log_path: ''
+    # also log the raw input messages to the MCAP file
+    log_inputs: false
+    # none or zstd (per chunk)
+    mcap_compression: 'none'
+    # trajectory (Path) and tie-point cloud of the whole survey
+    publish_cumulative: true
+    # run the global refinement and publish/log it at shutdown
+    finish_on_shutdown: true
+    # period of the diagnostic_msgs status
+    diagnostics_period_s: 1.0
+    # a repeated warning of the same reason at most this often
+    warning_throttle_s: 5.0

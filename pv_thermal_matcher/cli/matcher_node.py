@@ -1,0 +1,33 @@
+"""matcher_node: the live matcher (`matcher_node --ros-args --params-file config/matcher.yaml`)."""
+
+from __future__ import annotations
+
+import sys
+
+
+def main(args: list[str] | None = None) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from ..core.errors import ConfigError
+    from ..ros.node import MatcherNode
+
+    rclpy.init(args=args)
+    try:
+        node = MatcherNode()
+    except ConfigError as exc:
+        print(f'matcher_node: invalid parameter: {exc}', file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,181 @@
+"""Publish a recorded bag onto its topics with the original timing (``ros2 bag play`` here).
+
+Messages are published as the serialized CDR stored in the bag (rclpy publishes bytes), so the
+subscriber sees byte for byte what was recorded. Timing follows the bag's log times scaled by
+``rate``; ``start_offset_s`` skips the bag's beginning; ``loop`` repeats; topics can be selected
+and remapped; ``/clock`` (rosgraph_msgs/Clock) can be published for nodes with use_sim_time.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from ..core.errors import BagError
+from . import convert
+
+_NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class RawMessage:
+    """One bag message: topic, type, log time (ns) and its CDR bytes."""
+
+    topic: str
+    typename: str
+    log_time_ns: int
+    data: bytes
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """What to play and how (see replay_bag --help)."""
+
+    rate: float = 1.0
+    start_offset_s: float = 0.0
+    loop: bool = False
+    topics: tuple[str, ...] = ()  # empty: all
+    remap: dict[str, str] = field(default_factory=dict)
+    clock: bool = False
+    clock_hz: float = 100.0
+    wait_for_subscribers_s: float = 0.0  # wait until every publisher is matched (or timeout)
+    reliable: bool = True  # publishers' reliability (reliable also serves best-effort readers)
+    depth: int = 100
+
+    def __post_init__(self) -> None:
+        if not self.rate > 0:
+            msg = f'rate must be > 0, got {self.rate}'
+            raise BagError(msg)
+        if self.start_offset_s < 0 or self.clock_hz <= 0 or self.depth < 1:
+            msg = 'start offset must be >= 0, clock rate > 0 and depth >= 1'
+            raise BagError(msg)
+
+
+def iter_bag_raw(path: str | Path, topics: Iterable[str] = ()) -> Iterator[RawMessage]:
+    """Messages of a ROS 2 MCAP bag (a .mcap file or a rosbag2 folder) in file order."""
+    from ..io.mcap_log import iter_mcap_log
+
+    p = Path(path)
+    if p.is_dir():
+        files = sorted(p.glob('*.mcap'))
+        if not files:
+            msg = f'{p} holds no .mcap file'
+            raise BagError(msg)
+        p = files[0]
+    if not p.exists():
+        msg = f'bag {p} does not exist'
+        raise BagError(msg)
+    wanted = set(topics)
+    for m in iter_mcap_log(p):
+        if not wanted or m.topic in wanted:
+            yield RawMessage(m.topic, m.typename, m.log_time_ns, m.data)
+
+
+class BagReplayer(Node):
+    """A node that plays one bag. ``messages`` defaults to reading ``bag`` with io.bags."""
+
+    def __init__(self, bag: str | Path, options: ReplayOptions | None = None, *,
+                 messages: Callable[[], Iterable[RawMessage]] | None = None,
+                 node_name: str = 'replay_bag', **kwargs: Any) -> None:
+        super().__init__(node_name, **kwargs)
+        self.bag = Path(bag)
+        self.options = options or ReplayOptions()
+        self._messages = messages or (lambda: iter_bag_raw(self.bag, self.options.topics))
+        o = self.options
+        self._qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=o.depth,
+                               reliability=ReliabilityPolicy.RELIABLE if o.reliable
+                               else ReliabilityPolicy.BEST_EFFORT,
+                               durability=DurabilityPolicy.VOLATILE)
+        self._pubs: dict[tuple[str, str], Any] = {}
+        self._clock_pub = None
+        if o.clock:
+            from rosgraph_msgs.msg import Clock
+
+            self._clock_pub = self.create_publisher(Clock, '/clock', 10)
+        self.published = 0
+
+    def _publisher(self, topic: str, typename: str) -> Any:
+        key = (topic, typename)
+        pub = self._pubs.get(key)
+        if pub is None:
+            out_topic = self.options.remap.get(topic, topic)
+            pub = self.create_publisher(convert.message_class(typename), out_topic, self._qos)
+            self._pubs[key] = pub
+        return pub
+
+    def prepare(self) -> list[str]:
+        """Create every publisher up front (one pass over the bag's topics) and wait for them to
+        be matched; returns the topics that still have no subscriber."""
+        seen: dict[tuple[str, str], None] = {}
+        for m in self._messages():
+            seen.setdefault((m.topic, m.typename))
+        for topic, typename in seen:
+            self._publisher(topic, typename)
+        deadline = time.monotonic() + self.options.wait_for_subscribers_s
+        while True:
+            unmatched = [p.topic_name for p in self._pubs.values()
+                         if p.get_subscription_count() == 0]
+            if not unmatched or time.monotonic() >= deadline:
+                return unmatched
+            time.sleep(0.02)
+
+    def _publish_clock(self, bag_time_ns: int) -> None:
+        if self._clock_pub is None:
+            return
+        from rosgraph_msgs.msg import Clock
+
+        msg = Clock()
+        msg.clock.sec, msg.clock.nanosec = divmod(int(bag_time_ns), _NS)
+        self._clock_pub.publish(msg)
+
+    def play(self, should_continue: Callable[[], bool] = lambda: True) -> int:
+        """Play (looping if asked) until the bag ends or ``should_continue()`` is False."""
+        o = self.options
+        while True:
+            self._play_once(should_continue)
+            if not o.loop or not should_continue():
+                return self.published
+
+    def _play_once(self, should_continue: Callable[[], bool]) -> None:
+        o = self.options
+        first_ns = None
+        wall0 = 0.0
+        next_clock = 0.0
+        for m in self._messages():
+            if not should_continue():
+                return
+            if first_ns is None:
+                first_ns = m.log_time_ns + int(o.start_offset_s * _NS)
+                wall0 = time.monotonic()
+            if m.log_time_ns < first_ns:
+                continue
+            target = wall0 + (m.log_time_ns - first_ns) / _NS / o.rate
+            while True:
+                now = time.monotonic()
+                if self._clock_pub is not None and now >= next_clock:
+                    bag_now = first_ns + int((now - wall0) * o.rate * _NS)
+                    self._publish_clock(min(bag_now, m.log_time_ns))
+                    next_clock = now + 1.0 / o.clock_hz
+                if now >= target:
+                    break
+                wait = target - now
+                if self._clock_pub is not None:
+                    wait = min(wait, max(0.0, next_clock - now))
+                time.sleep(min(wait, 0.1))
+            self._publisher(m.topic, m.typename).publish(m.data)
+            self.published += 1
+
+
+def topic_types(messages: Iterable[RawMessage]) -> dict[str, str]:
+    """Topic -> message type of a message stream (for --list)."""
+    out: dict[str, str] = {}
+    for m in messages:
+        out.setdefault(m.topic, m.typename)
+    return out
+
