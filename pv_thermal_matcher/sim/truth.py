@@ -20,17 +20,20 @@ On disk (beside the bag, ``<output>/truth/``, see :func:`save_truth` / :func:`lo
 
 from __future__ import annotations
 
-import csv
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 
 from ..core.errors import InputError
-from ..core.geometry import CameraIntrinsics, CameraPose, EnuFrame, quaternion_xyzw_from_matrix
+from ..core.geometry import CameraIntrinsics, CameraPose, EnuFrame
+from ..io.exports import camera_rows, read_cameras_csv, write_cameras_csv
 from .scene import KIND_NONE, Scene, SceneConfig
 
 TRUTH_FORMAT = 'pv_thermal_truth/1'
+#: Columns the truth cameras.csv adds to the export contract (exact ENU position, strip index).
+TRUTH_EXTRA_COLUMNS = ('east_m', 'north_m', 'up_m', 'strip')
 
 
 class GroundTruth:
@@ -98,17 +101,12 @@ def save_truth(directory: Path, truth: GroundTruth, *, seed: int, survey: dict |
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     stamps = truth.stamps_ns
-    pos = np.array([truth.poses[s].position_enu_m for s in stamps]).reshape(-1, 3)
-    geo = truth.enu.geodetic_from_enu(pos) if len(stamps) else np.zeros((0, 3))
-    with open(directory / 'cameras.csv', 'w', newline='') as f:
-        w = csv.writer(f)
-        w.writerow(['stamp_ns', 'latitude_deg', 'longitude_deg', 'altitude_m', 'qx', 'qy', 'qz',
-                    'qw', 'east_m', 'north_m', 'up_m', 'strip'])
-        for s, g, p in zip(stamps, geo, pos, strict=True):
-            q = quaternion_xyzw_from_matrix(truth.poses[s].enu_from_optical)
-            w.writerow([s, f'{g[0]:.10f}', f'{g[1]:.10f}', f'{g[2]:.4f}',
-                        *(f'{v:.10f}' for v in q), *(f'{v:.4f}' for v in p),
-                        truth.strips.get(s, 0)])
+    poses = [truth.poses[s] for s in stamps]
+    rows = [dataclasses.replace(r, extra={
+                'east_m': f'{p.position_enu_m[0]:.5f}', 'north_m': f'{p.position_enu_m[1]:.5f}',
+                'up_m': f'{p.position_enu_m[2]:.5f}', 'strip': str(truth.strips.get(s, 0))})
+            for s, p, r in zip(stamps, poses, camera_rows(stamps, poses, truth.enu), strict=True)]
+    write_cameras_csv(directory / 'cameras.csv', rows, TRUTH_EXTRA_COLUMNS)
     k = truth.intrinsics
     doc = {
         'format': TRUTH_FORMAT,
@@ -132,8 +130,6 @@ def load_truth(directory: Path) -> GroundTruth:
 
     The exact poses come from the ENU columns of ``cameras.csv`` (so no geodetic round trip) and
     the rotations from the quaternion columns."""
-    from ..core.geometry import matrix_from_quaternion_xyzw
-
     directory = Path(directory)
     try:
         doc = json.loads((directory / 'scene.json').read_text())
@@ -152,15 +148,12 @@ def load_truth(directory: Path) -> GroundTruth:
     enu = EnuFrame(o['latitude_deg'], o['longitude_deg'], o['altitude_m'])
     poses: dict[int, CameraPose] = {}
     strips: dict[int, int] = {}
-    try:
-        with open(directory / 'cameras.csv', newline='') as f:
-            for row in csv.DictReader(f):
-                stamp = int(row['stamp_ns'])
-                q = [float(row[c]) for c in ('qx', 'qy', 'qz', 'qw')]
-                p = [float(row[c]) for c in ('east_m', 'north_m', 'up_m')]
-                poses[stamp] = CameraPose(np.array(p), matrix_from_quaternion_xyzw(np.array(q)))
-                strips[stamp] = int(row.get('strip', 0))
-    except (OSError, KeyError, ValueError) as exc:
-        msg = f'cannot read {directory / "cameras.csv"}: {exc}'
-        raise InputError(msg) from exc
+    for row in read_cameras_csv(directory / 'cameras.csv'):
+        try:
+            p = [float(row.extra[c]) for c in TRUTH_EXTRA_COLUMNS[:3]]
+            strips[row.stamp_ns] = int(row.extra.get('strip', 0))
+        except (KeyError, ValueError) as exc:
+            msg = f'{directory / "cameras.csv"}: bad truth column ({exc})'
+            raise InputError(msg) from exc
+        poses[row.stamp_ns] = CameraPose(np.array(p), row.enu_from_optical)
     return GroundTruth(scene, intrinsics, enu, poses, strips)

@@ -1,0 +1,166 @@
+"""The export contract every run writes, and its readers.
+
+* ``cameras.csv``: header ``stamp_ns,latitude_deg,longitude_deg,altitude_m,qx,qy,qz,qw``, one row
+  per aligned image; the quaternion (x, y, z, w) rotates optical-frame vectors (REP-103 optical:
+  x right, y down, z forward) into local ENU; the altitude is ellipsoidal like NavSatFix. More
+  columns may follow the contract's (readers keep them in ``CameraRow.extra``).
+* ``tie_points.csv``: header ``track_id,stamp_ns,u_px,v_px``, one row per observation; pixels in
+  the OpenCV convention (centres at integers) in the intrinsics of the bag's camera_info.
+
+``stamp_ns`` is the image's header stamp in integer nanoseconds, exactly as in the bag. Values are
+written with enough digits for sub-millimetre positions (1e-10 deg ~ 0.01 mm) and 1e-3 px.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..core.errors import InputError
+from ..core.geometry import (
+    CameraPose,
+    EnuFrame,
+    matrix_from_quaternion_xyzw,
+    quaternion_xyzw_from_matrix,
+)
+from ..core.types import TiePoint
+
+CAMERAS_COLUMNS = ('stamp_ns', 'latitude_deg', 'longitude_deg', 'altitude_m', 'qx', 'qy', 'qz',
+                   'qw')
+TIE_POINTS_COLUMNS = ('track_id', 'stamp_ns', 'u_px', 'v_px')
+
+
+@dataclass(frozen=True)
+class CameraRow:
+    """One cameras.csv row; ``extra`` holds columns beyond the contract (name -> text)."""
+
+    stamp_ns: int
+    latitude_deg: float
+    longitude_deg: float
+    altitude_m: float
+    qx: float
+    qy: float
+    qz: float
+    qw: float
+    extra: Mapping[str, str] = field(default_factory=dict)
+
+    @property
+    def enu_from_optical(self) -> np.ndarray:
+        """Rotation (3, 3) of the row's quaternion."""
+        return matrix_from_quaternion_xyzw(np.array([self.qx, self.qy, self.qz, self.qw]))
+
+    def pose(self, enu: EnuFrame) -> CameraPose:
+        """The row as a CameraPose in the ENU frame ``enu``."""
+        pos = enu.enu_from_geodetic(self.latitude_deg, self.longitude_deg, self.altitude_m)[0]
+        return CameraPose(pos, self.enu_from_optical)
+
+
+@dataclass(frozen=True)
+class TieRow:
+    """One tie_points.csv row (an observation of a track)."""
+
+    track_id: int
+    stamp_ns: int
+    u_px: float
+    v_px: float
+
+
+def camera_rows(stamps_ns: Iterable[int], poses: Iterable[CameraPose], enu: EnuFrame
+                ) -> list[CameraRow]:
+    """CameraRows of ENU poses (converted to geodetic in the frame ``enu``)."""
+    stamps = [int(s) for s in stamps_ns]
+    poses = list(poses)
+    if len(stamps) != len(poses):
+        msg = f'{len(stamps)} stamps but {len(poses)} poses'
+        raise InputError(msg)
+    if not stamps:
+        return []
+    geo = enu.geodetic_from_enu(np.array([p.position_enu_m for p in poses]))
+    rows = []
+    for s, p, g in zip(stamps, poses, geo, strict=True):
+        q = quaternion_xyzw_from_matrix(p.enu_from_optical)
+        rows.append(CameraRow(s, float(g[0]), float(g[1]), float(g[2]), *(float(v) for v in q)))
+    return rows
+
+
+def tie_rows(tie_points: Iterable[TiePoint]) -> list[TieRow]:
+    """One TieRow per observation of each tie point, in track order."""
+    return [TieRow(tp.track_id, o.stamp_ns, o.u_px, o.v_px)
+            for tp in tie_points for o in tp.observations]
+
+
+def write_cameras_csv(path: str | Path, rows: Iterable[CameraRow],
+                      extra_columns: tuple[str, ...] = ()) -> int:
+    """Write cameras.csv (the contract's columns, then ``extra_columns`` from ``row.extra``);
+    returns the number of rows."""
+    n = 0
+    with open(path, 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(CAMERAS_COLUMNS + tuple(extra_columns))
+        for r in rows:
+            w.writerow([int(r.stamp_ns), f'{r.latitude_deg:.10f}', f'{r.longitude_deg:.10f}',
+                        f'{r.altitude_m:.4f}', f'{r.qx:.10f}', f'{r.qy:.10f}', f'{r.qz:.10f}',
+                        f'{r.qw:.10f}', *(r.extra.get(c, '') for c in extra_columns)])
+            n += 1
+    return n
+
+
+def write_tie_points_csv(path: str | Path, rows: Iterable[TieRow]) -> int:
+    """Write tie_points.csv; returns the number of observations."""
+    n = 0
+    with open(path, 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(TIE_POINTS_COLUMNS)
+        for r in rows:
+            w.writerow([int(r.track_id), int(r.stamp_ns), f'{r.u_px:.3f}', f'{r.v_px:.3f}'])
+            n += 1
+    return n
+
+
+def _read(path: str | Path, columns: tuple[str, ...]) -> Iterable[tuple[int, dict[str, str]]]:
+    path = Path(path)
+    try:
+        f = open(path, newline='')
+    except OSError as exc:
+        msg = f'cannot open {path}: {exc}'
+        raise InputError(msg) from exc
+    with f:
+        reader = csv.DictReader(f)
+        missing = [c for c in columns if c not in (reader.fieldnames or [])]
+        if missing:
+            msg = f'{path}: missing column(s) {", ".join(missing)} (header {reader.fieldnames})'
+            raise InputError(msg)
+        for line, row in enumerate(reader, start=2):
+            yield line, row
+
+
+def read_cameras_csv(path: str | Path) -> list[CameraRow]:
+    """All rows of a cameras.csv, in file order; InputError naming the line on bad values."""
+    out = []
+    for line, row in _read(path, CAMERAS_COLUMNS):
+        try:
+            vals = [float(row[c]) for c in CAMERAS_COLUMNS[1:]]
+            stamp = int(row['stamp_ns'])
+        except (TypeError, ValueError) as exc:
+            msg = f'{path}:{line}: bad value ({exc})'
+            raise InputError(msg) from exc
+        extra = {k: v for k, v in row.items() if k not in CAMERAS_COLUMNS and k is not None}
+        out.append(CameraRow(stamp, *vals, extra=extra))
+    return out
+
+
+def read_tie_points_csv(path: str | Path) -> list[TieRow]:
+    """All rows of a tie_points.csv, in file order; InputError naming the line on bad values."""
+    out = []
+    for line, row in _read(path, TIE_POINTS_COLUMNS):
+        try:
+            out.append(TieRow(int(row['track_id']), int(row['stamp_ns']), float(row['u_px']),
+                              float(row['v_px'])))
+        except (TypeError, ValueError) as exc:
+            msg = f'{path}:{line}: bad value ({exc})'
+            raise InputError(msg) from exc
+    return out
