@@ -159,11 +159,9 @@ def make_survey(*, strips: int = 4, per_strip: int = 25, altitude_m: float = 40.
     return SyntheticSurvey(intr, tuple(images), landmarks, outliers, total)
 
 
-def similarity_errors(estimated_m: np.ndarray, truth_m: np.ndarray,
-                      est_rot: list[np.ndarray], true_rot: list[np.ndarray]
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """Per-axis position RMSE (3,) after a best-fit similarity (Umeyama) and rotation errors (N,)
-    in degrees after its rotation."""
+def fit_similarity(estimated_m: np.ndarray, truth_m: np.ndarray):
+    """Best-fit similarity (Umeyama) mapping estimated points (N, 3) onto truth (N, 3):
+    a function applying it to (M, 3) points, and its rotation (3, 3)."""
     a, b = np.asarray(estimated_m), np.asarray(truth_m)
     ma, mb = a.mean(0), b.mean(0)
     cov = (b - mb).T @ (a - ma) / len(a)
@@ -173,8 +171,16 @@ def similarity_errors(estimated_m: np.ndarray, truth_m: np.ndarray,
         s[2, 2] = -1
     rot = u @ s @ vt
     scale = np.trace(np.diag(d) @ s) / ((a - ma) ** 2).sum() * len(a)
-    aligned = (scale * (rot @ (a - ma).T)).T + mb
-    rmse = np.sqrt(((aligned - b) ** 2).mean(0))
+    return (lambda p: (scale * (rot @ (np.asarray(p) - ma).T)).T + mb), rot
+
+
+def similarity_errors(estimated_m: np.ndarray, truth_m: np.ndarray,
+                      est_rot: list[np.ndarray], true_rot: list[np.ndarray]
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis position RMSE (3,) after a best-fit similarity (Umeyama) and rotation errors (N,)
+    in degrees after its rotation."""
+    apply, rot = fit_similarity(estimated_m, truth_m)
+    rmse = np.sqrt(((apply(estimated_m) - np.asarray(truth_m)) ** 2).mean(0))
     rot_err = []
     for re, rt in zip(est_rot, true_rot):
         c = (np.trace((rot @ re).T @ rt) - 1) / 2

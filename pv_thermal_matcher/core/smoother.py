@@ -475,6 +475,27 @@ class Smoother:
         up.time_ms = (time.perf_counter() - t0) * 1e3
         return up
 
+    def batch_adjust(self) -> SmootherUpdate:
+        """Batch LM from the priors on the same tie points: the reference the incremental
+        solution and ``refine()`` are measured against. Every pose goes back to its prior, every
+        track is triangulated from the priors, then a wide-kernel solve, the real kernel, the
+        post-adjustment rejection and a final solve."""
+        t0 = time.perf_counter()
+        up = SmootherUpdate()
+        for cam in self._cams:
+            cam.pose = _pose3(cam.prior.pose)
+            cam.aligned = False
+        for t in self._tracks.values():
+            t.point = None
+            t.active = [True] * len(t.cams)
+        self._triangulate(list(self._tracks), up)
+        tids = sorted(tid for tid, t in self._tracks.items() if t.point is not None)
+        free = sorted({ci for tid in tids for ci in self._tracks[tid].active_cams()})
+        self._solve(free, tids, up, wide=True, max_iterations=self.config.global_max_iterations,
+                    resolve=True)
+        up.time_ms = (time.perf_counter() - t0) * 1e3
+        return up
+
     def _build(self, free: list[int], tids: list[int], *, wide: bool
                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[tuple[int, int]]]:
         cfg = self.config

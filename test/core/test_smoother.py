@@ -1,0 +1,158 @@
+"""Incremental aerial triangulation on synthetic tie points from known geometry (seeded)."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pv_thermal_matcher.core.config import SmootherConfig
+from pv_thermal_matcher.core.errors import ConfigError, InputError
+from pv_thermal_matcher.core.smoother import Smoother, post_adjustment_inliers
+from pv_thermal_matcher.core.types import TieKind
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / 'bench'))
+from synthetic_ties import (  # noqa: E402
+    SyntheticObservation,
+    fit_similarity,
+    make_survey,
+    similarity_errors,
+)
+
+CONFIG = SmootherConfig(pixel_sigma_px=0.5)
+
+
+def _run(survey, smoother, skip=()):
+    updates = []
+    for im in survey.images:
+        obs = [o for o in im.observations if o.stamp_ns not in skip]
+        updates.append(smoother.add_image(im.stamp_ns, im.prior, survey.intrinsics, obs))
+    return updates
+
+
+def _errors(survey, smoother):
+    est = smoother.camera_estimates()
+    return similarity_errors(np.array([e.pose.position_enu_m for e in est]),
+                             np.array([im.truth.position_enu_m for im in survey.images]),
+                             [e.pose.enu_from_optical for e in est],
+                             [im.truth.enu_from_optical for im in survey.images])
+
+
+@pytest.fixture(scope='module')
+def survey():
+    return make_survey(strips=2, per_strip=9, points_per_m2=1.5, outlier_fraction=0.15, seed=4)
+
+
+@pytest.fixture(scope='module')
+def run(survey):
+    """The survey through the smoother image by image, then the global refinement."""
+    sm = Smoother(CONFIG)
+    updates = _run(survey, sm)
+    return sm, updates, sm.refine()
+
+
+@pytest.fixture(scope='module')
+def solved(run):
+    return run[0]
+
+
+def test_smoother_aligns_every_image_and_recovers_block_geometry_with_outliers(run, survey):
+    sm, updates, up = run
+    assert all(u.aligned for u in updates[1:])
+    assert max(u.time_ms for u in updates) < 1000.0
+    assert up.rejected_post_adjustment > 0
+    rmse, rot = _errors(survey, sm)
+    prior_rmse, _ = similarity_errors(
+        np.array([im.prior.pose.position_enu_m for im in survey.images]),
+        np.array([im.truth.position_enu_m for im in survey.images]),
+        [im.prior.pose.enu_from_optical for im in survey.images],
+        [im.truth.enu_from_optical for im in survey.images])
+    assert all(c.aligned for c in sm.camera_estimates())
+    assert np.all(rmse < 0.1), rmse
+    assert np.all(rmse < prior_rmse + 0.02), (rmse, prior_rmse)
+    assert np.median(rot) < 0.2, np.median(rot)
+    total, used = sm.observation_counts()
+    # Most wrong observations go, most right ones stay.
+    assert used < total - 0.7 * survey.outlier_observations
+    assert used > total - 1.5 * survey.outlier_observations
+
+
+def test_tie_points_are_triangulated_on_the_ground_truth(solved, survey):
+    tps = [t for t in solved.tie_points()
+           if t.position_enu_m is not None and len(t.observations) >= 3]
+    assert len(tps) > 500
+    # The block's datum comes from the biased GNSS: compare after the cameras' similarity.
+    cams = solved.camera_estimates()
+    apply, _ = fit_similarity(np.array([c.pose.position_enu_m for c in cams]),
+                              np.array([im.truth.position_enu_m for im in survey.images]))
+    d = apply(np.array([t.position_enu_m for t in tps])) \
+        - survey.landmarks_enu_m[[t.track_id for t in tps]]
+    assert np.median(np.linalg.norm(d, axis=1)) < 0.1
+    assert np.nanmedian([t.reprojection_rms_px for t in tps]) < 1.0
+
+
+def test_image_without_tie_points_keeps_its_prior_and_is_not_aligned(survey):
+    lonely = survey.images[5].stamp_ns
+    sm = Smoother(CONFIG)
+    updates = _run(survey, sm, skip={lonely})
+    assert not updates[5].aligned
+    sm.refine()
+    est = {e.stamp_ns: e for e in sm.camera_estimates()}
+    assert not est[lonely].aligned
+    np.testing.assert_allclose(est[lonely].pose.position_enu_m,
+                               survey.images[5].prior.pose.position_enu_m, atol=1e-9)
+    assert sum(e.aligned for e in est.values()) == len(survey.images) - 1
+
+
+def test_degenerate_observations_are_dropped_and_counted_never_raised(survey):
+    sm = Smoother(CONFIG)
+    for im in survey.images[:6]:
+        sm.add_image(im.stamp_ns, im.prior, survey.intrinsics, im.observations)
+    im = survey.images[0]
+    bad = [SyntheticObservation(10**9, TieKind.POINT, 12345, 10.0, 10.0),  # unknown image
+           SyntheticObservation(10**9 + 1, TieKind.POINT, im.stamp_ns, float('nan'), 3.0),
+           # a two-view track with zero parallax (the same camera twice is a duplicate)
+           SyntheticObservation(10**9 + 2, TieKind.POINT, im.stamp_ns, 100.0, 100.0),
+           SyntheticObservation(10**9 + 2, TieKind.POINT, im.stamp_ns, 100.0, 100.0)]
+    stamp = im.stamp_ns + 10**12
+    up = sm.add_image(stamp, im.prior, survey.intrinsics, bad)
+    assert up.dropped_observations == 3
+    assert not up.aligned
+    sm.refine()
+    assert sm.image_count == 7
+
+
+def test_repeated_image_stamp_is_an_input_error(survey):
+    sm = Smoother(CONFIG)
+    im = survey.images[0]
+    sm.add_image(im.stamp_ns, im.prior, survey.intrinsics, ())
+    with pytest.raises(InputError, match='already added'):
+        sm.add_image(im.stamp_ns, im.prior, survey.intrinsics, ())
+
+
+def test_post_adjustment_criterion_rejects_gross_errors_iteratively():
+    rng = np.random.default_rng(0)
+    res = np.abs(rng.normal(0.0, 0.5, 1000))
+    res[:50] = rng.uniform(20.0, 60.0, 50)
+    keep = post_adjustment_inliers(res, factor=3.0, min_px=1.5, max_rounds=10)
+    assert not keep[:50].any()
+    assert keep[50:].mean() > 0.99
+    # A single pass would keep the smaller gross errors: the first RMSE is inflated by them.
+    once = post_adjustment_inliers(res, factor=3.0, min_px=1.5, max_rounds=1)
+    assert once[:50].any()
+
+
+def test_smoother_config_names_the_bad_field():
+    with pytest.raises(ConfigError, match='window_images'):
+        SmootherConfig(window_images=0)
+    with pytest.raises(ConfigError, match='pixel_sigma_px'):
+        SmootherConfig(pixel_sigma_px=-1.0)
+
+
+def test_global_refinement_matches_batch_lm_on_the_same_tie_points(run, survey):
+    # Last in the module: batch_adjust() restarts the shared smoother from the priors.
+    sm = run[0]
+    refined, _ = _errors(survey, sm)
+    sm.batch_adjust()
+    batch, _ = _errors(survey, sm)
+    assert np.all(np.abs(refined - batch) < 0.02), (refined, batch)
