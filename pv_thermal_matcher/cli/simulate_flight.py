@@ -79,7 +79,9 @@ def main(args: list[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         survey = simulate(config)
-        save_truth(out / 'truth', survey.truth, seed=ns.seed, survey=config.to_dict())
+        priors = {int(st): survey.prior(i).pose for i, st in enumerate(survey.stamps_ns)}
+        save_truth(out / 'truth', survey.truth, seed=ns.seed, survey=config.to_dict(),
+                   priors=priors)
         with tqdm(total=len(survey), unit='img', disable=ns.no_progress,
                   desc='simulate_flight') as bar:
             counts = write_survey_bag(survey, bag, compressed=ns.compressed, single_file=ns.mcap,

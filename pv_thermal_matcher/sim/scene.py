@@ -48,7 +48,6 @@ KIND_ROOF = 2
 KIND_WALL = 3
 KIND_TREE = 4
 
-_TOP_M = 40.0  # nothing in the scene is higher than this (culling bound)
 
 
 @dataclass(frozen=True)
@@ -115,13 +114,13 @@ class SceneConfig:
     rows: RowGeometry = field(default_factory=RowGeometry)
     rooftop_rows: RowGeometry = _ROOFTOP_ROWS
     row_azimuth_deg: float = 180.0  # direction the panels face, clockwise from north
-    block_size_m: tuple[float, float] = (64.0, 44.0)  # along rows x across rows, incl. roads
+    block_size_m: tuple[float, float] = (85.0, 56.0)  # along rows x across rows, incl. roads
     track_width_m: float = 3.0  # service tracks on every block border
-    road_width_m: float = 6.0  # concrete road every `road_every_blocks` borders
-    road_every_blocks: int = 3
+    road_width_m: float = 5.0  # concrete road every `road_every_blocks` borders
+    road_every_blocks: int = 4
     block_margin_m: float = 1.5  # between the track edge and the first row
     # block kinds drawn with these weights: pv, building, vegetation, soil
-    block_weights: tuple[float, float, float, float] = (0.7, 0.15, 0.1, 0.05)
+    block_weights: tuple[float, float, float, float] = (0.8, 0.1, 0.07, 0.03)
     rooftop_array_probability: float = 0.7  # buildings carrying a rooftop array
     trees_per_hectare: float = 25.0  # on vegetation blocks and along roads
     sun_azimuth_deg: float = 200.0
@@ -199,7 +198,7 @@ def scene_preset(name: str = 'dense', **overrides) -> SceneConfig:
     elif name == 'utility':
         base = SceneConfig(layout='utility',
                            rows=RowGeometry(row_pitch_m=7.5, modules_per_table=28),
-                           block_size_m=(90.0, 60.0), block_weights=(0.85, 0.03, 0.09, 0.03),
+                           block_size_m=(120.0, 75.0), block_weights=(0.85, 0.03, 0.09, 0.03),
                            trees_per_hectare=12.0)
     else:
         base = SceneConfig(layout='rooftop', block_size_m=(48.0, 36.0),
@@ -382,6 +381,12 @@ class Scene:
         a = math.radians(config.row_azimuth_deg)
         self._site_x = np.array([-math.cos(a), math.sin(a)])  # along rows (EN)
         self._site_y = np.array([-math.sin(a), -math.cos(a)])  # across rows, up the slope
+        self._site_origin = _site_origin(config, self.extent_en_m)
+        # culling bound: nothing in the scene reaches higher
+        tops = [2.0] + [a.origin_enu_m[2] + a.geometry.low_edge_height_m
+                        + a.geometry.slope_length_m for a in arrays] \
+            + [b.height_m for b in buildings] + [tr.centre_enu_m[2] + tr.radius_m for tr in trees]
+        self.top_m = float(max(tops)) + 0.1
         el, az = math.radians(config.sun_elevation_deg), math.radians(config.sun_azimuth_deg)
         self.sun_dir_enu = np.array([math.cos(el) * math.sin(az), math.cos(el) * math.cos(az),
                                      math.sin(el)])
@@ -402,8 +407,9 @@ class Scene:
         sx = np.array([-math.cos(a), math.sin(a)])
         sy = np.array([-math.sin(a), -math.cos(a)])
         corners = np.array([[e0, n0], [e1, n0], [e1, n1], [e0, n1]])
-        cx, cy = corners @ sx, corners @ sy
         bx, by = config.block_size_m
+        ox, oy = _site_origin(config, (e0, n0, e1, n1))
+        cx, cy = corners @ sx - ox, corners @ sy - oy
         weights = np.asarray(config.block_weights, dtype=np.float64)
         weights = weights / weights.sum()
         arrays: list[PvArray] = []
@@ -412,9 +418,10 @@ class Scene:
         half_track = config.track_width_m / 2.0
         for i in range(int(math.floor(cx.min() / bx)), int(math.ceil(cx.max() / bx))):
             for j in range(int(math.floor(cy.min() / by)), int(math.ceil(cy.max() / by))):
-                kind = int(rng.choice(4, p=weights))
-                lo_x = i * bx + half_track + config.block_margin_m
-                lo_y = j * by + half_track + config.block_margin_m
+                # the block under the survey's centre is PV: the flight surveys the station
+                kind = 0 if (i, j) == (0, 0) else int(rng.choice(4, p=weights))
+                lo_x = ox + i * bx + half_track + config.block_margin_m
+                lo_y = oy + j * by + half_track + config.block_margin_m
                 size_x = bx - 2 * (half_track + config.block_margin_m)
                 size_y = by - 2 * (half_track + config.block_margin_m)
                 if kind == 0:
@@ -441,11 +448,11 @@ class Scene:
                         p = np.array([rng.uniform(lo_x, lo_x + size_x),
                                       rng.uniform(lo_y, lo_y + size_y)])
                         trees.append(cls._make_tree(rng, len(trees), p[0] * sx + p[1] * sy))
-                # trees along the block's lower border (roadside)
-                for _ in range(rng.poisson(config.trees_per_hectare * bx * by / 1e4 * 0.4)):
-                    p = np.array([rng.uniform(i * bx, (i + 1) * bx),
-                                  j * by + half_track + rng.uniform(0.3, 1.0)])
-                    trees.append(cls._make_tree(rng, len(trees), p[0] * sx + p[1] * sy))
+                if kind != 0:  # roadside trees, never beside panel rows (they would shade them)
+                    for _ in range(rng.poisson(config.trees_per_hectare * bx * by / 1e4 * 0.4)):
+                        p = np.array([ox + rng.uniform(i * bx, (i + 1) * bx),
+                                      oy + j * by + half_track + rng.uniform(2.0, 3.0)])
+                        trees.append(cls._make_tree(rng, len(trees), p[0] * sx + p[1] * sy))
         return cls(config, seed, (e0, n0, e1, n1), arrays, buildings, trees)
 
     @staticmethod
@@ -480,58 +487,64 @@ class Scene:
         d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
         n = len(d)
         o = np.asarray(origins, dtype=np.float64)
-        o = np.broadcast_to(o, (n, 3)) if o.ndim == 1 else o.reshape(-1, 3)
+        single = o.ndim == 1
+        o = o.reshape(1, 3) if single else o.reshape(-1, 3)  # one origin broadcasts over rays
         t = np.full(n, np.inf)
         kind = np.full(n, KIND_NONE, dtype=np.int8)
         obj = np.zeros(n, dtype=np.int32)
         row = np.zeros(n, dtype=np.int32)
         x_m = np.zeros(n)
         w_m = np.zeros(n)
+        dz = d[:, 2]
+        with np.errstate(divide='ignore', invalid='ignore'):
+            s0 = -o[:, 2] / dz
+            s1 = (self.top_m - o[:, 2]) / dz
         if not panels_only:
-            with np.errstate(divide='ignore', invalid='ignore'):
-                tg = -o[:, 2] / d[:, 2]
-            ok = tg > 0
-            t[ok] = tg[ok]
+            ok = s0 > 0
+            t[ok] = s0[ok]
             kind[ok] = KIND_GROUND
         if n == 0:
             return Hits(t, np.zeros((0, 3)), kind, obj, row, x_m, w_m)
-        # EN bounding boxes of the rays between up = 0 and up = top, for culling
-        with np.errstate(divide='ignore', invalid='ignore'):
-            s0 = -o[:, 2] / d[:, 2]
-            s1 = (_TOP_M - o[:, 2]) / d[:, 2]
+        # EN bounding boxes of the rays between up = 0 and the tallest object, for culling
         s0 = np.where(np.isfinite(s0), np.clip(s0, 0.0, 1e4), 0.0)
         s1 = np.where(np.isfinite(s1), np.clip(s1, 0.0, 1e4), 0.0)
-        p0 = o[:, :2] + s0[:, None] * d[:, :2]
-        p1 = o[:, :2] + s1[:, None] * d[:, :2]
-        lo_en = np.minimum(p0, p1)
-        hi_en = np.maximum(p0, p1)
-        box = (lo_en.min(axis=0), hi_en.max(axis=0))
+        e0, e1 = o[:, 0] + s0 * d[:, 0], o[:, 0] + s1 * d[:, 0]
+        n0, n1 = o[:, 1] + s0 * d[:, 1], o[:, 1] + s1 * d[:, 1]
+        lo_e, hi_e = np.minimum(e0, e1), np.maximum(e0, e1)
+        lo_n, hi_n = np.minimum(n0, n1), np.maximum(n0, n1)
+        box = (lo_e.min(), lo_n.min(), hi_e.max(), hi_n.max())
 
         def candidates(lo: np.ndarray, hi: np.ndarray) -> np.ndarray | None:
-            if np.any(hi < box[0]) or np.any(lo > box[1]):
+            if hi[0] < box[0] or hi[1] < box[1] or lo[0] > box[2] or lo[1] > box[3]:
                 return None
-            sel = np.nonzero((hi_en[:, 0] >= lo[0]) & (lo_en[:, 0] <= hi[0])
-                             & (hi_en[:, 1] >= lo[1]) & (lo_en[:, 1] <= hi[1]))[0]
+            sel = np.nonzero((hi_e >= lo[0]) & (lo_e <= hi[0]) & (hi_n >= lo[1])
+                             & (lo_n <= hi[1]))[0]
             return sel if len(sel) else None
+
+        def sub(sel: np.ndarray) -> np.ndarray:
+            return o if single else o[sel]
 
         for arr in self.arrays:
             c = arr.corners_en()
             sel = candidates(c.min(axis=0), c.max(axis=0))
             if sel is not None:
-                self._intersect_array(arr, o[sel], d[sel], sel, t, kind, obj, row, x_m, w_m)
+                self._intersect_array(arr, sub(sel), d[sel], sel, t, kind, obj, row, x_m, w_m)
         if not panels_only:
             for b in self.buildings:
                 r = math.hypot(*b.half_size_m)
                 sel = candidates(b.centre_en_m - r, b.centre_en_m + r)
                 if sel is not None:
-                    self._intersect_building(b, o[sel], d[sel], sel, t, kind, obj)
+                    self._intersect_building(b, np.broadcast_to(sub(sel), (len(sel), 3)),
+                                             d[sel], sel, t, kind, obj)
             for tr in self.trees:
                 c = tr.centre_enu_m[:2]
                 sel = candidates(c - tr.radius_m, c + tr.radius_m)
                 if sel is not None:
-                    self._intersect_tree(tr, o[sel], d[sel], sel, t, kind, obj)
-        point = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
-        point[~np.isfinite(t)] = np.nan
+                    self._intersect_tree(tr, np.broadcast_to(sub(sel), (len(sel), 3)), d[sel],
+                                         sel, t, kind, obj)
+        finite = np.isfinite(t)
+        point = o + np.where(finite, t, 0.0)[:, None] * d
+        point[~finite] = np.nan
         hits = Hits(t, point, kind, obj, row, x_m, w_m)
         hits.panel_bits = self._panel_bits(hits)
         return hits
@@ -540,6 +553,10 @@ class Scene:
     def _intersect_array(arr: PvArray, o: np.ndarray, d: np.ndarray, sel: np.ndarray,
                          t: np.ndarray, kind: np.ndarray, obj: np.ndarray, row: np.ndarray,
                          x_m: np.ndarray, w_m: np.ndarray) -> None:
+        """Hits of rays (origins (1 or M, 3), dirs (M, 3)) with the array's tilted row planes.
+
+        A ray crosses the panels' height band over a short stretch of y; only the rows that
+        stretch touches (at most two for downward-looking rays) can be hit."""
         g = arr.geometry
         x_ax, y_ax = arr.axes
         rel = o - arr.origin_enu_m
@@ -549,44 +566,52 @@ class Scene:
         st, ct = math.sin(tilt), math.cos(tilt)
         h_lo = g.low_edge_height_m
         h_hi = h_lo + g.slope_length_m * st
-        with np.errstate(divide='ignore', invalid='ignore'):
-            ta = (h_hi - oz) / dz
-            tb = (h_lo - oz) / dz
-        ya, yb = oy + ta * dy, oy + tb * dy
-        denom = -st * dy + ct * dz
-        num0 = -(-st * oy + ct * oz)
         pitch = g.row_pitch_m
         table_pitch = g.table_length_m + g.table_gap_m
+        with np.errstate(divide='ignore', invalid='ignore'):
+            slope = dy / dz
+            ya = oy + (h_hi - oz) * slope
+            yb = oy + (h_lo - oz) * slope
+            denom = ct * dz - st * dy
+        valid = np.isfinite(ya) & np.isfinite(yb) & (denom != 0)
+        y_min = np.where(valid, np.minimum(ya, yb), -1e9)
+        y_max = np.where(valid, np.maximum(ya, yb), -1e9)
+        num0 = st * oy - ct * oz  # plane k: ct z - st y = ct h_lo - st k pitch
         best = t[sel].copy()
-        kbest = np.full(len(sel), -1, dtype=np.int64)
-        xbest = np.zeros(len(sel))
-        wbest = np.zeros(len(sel))
-        with np.errstate(invalid='ignore', divide='ignore'):
-            k_lo = np.floor(np.nan_to_num(np.minimum(ya, yb), nan=-1e9, posinf=1e9, neginf=-1e9)
-                            / pitch)
-            k_hi = np.floor(np.nan_to_num(np.maximum(ya, yb), nan=-1e9, posinf=1e9, neginf=-1e9)
-                            / pitch)
-            for k in (k_lo, k_hi):
-                k = np.clip(k, -1, arr.n_rows).astype(np.int64)
-                c_k = ct * h_lo - st * k * pitch
-                tk = (c_k + num0) / denom
-                yk = oy + tk * dy - k * pitch
-                xk = ox + tk * dx
-                ok = ((k >= 0) & (k < arr.n_rows) & (tk > 0) & (tk < best) & (yk >= 0)
-                      & (yk <= g.depth_m) & (xk >= 0) & (xk <= arr.row_length_m)
-                      & (np.mod(xk, table_pitch) <= g.table_length_m))
-                best = np.where(ok, tk, best)
-                kbest = np.where(ok, k, kbest)
-                xbest = np.where(ok, xk, xbest)
-                wbest = np.where(ok, yk / ct, wbest)
-        hit = kbest >= 0
+        k_best = np.full(len(sel), -1, dtype=np.int64)
+        x_best = np.zeros(len(sel))
+        w_best = np.zeros(len(sel))
+        k_lo = np.floor(np.clip(y_min, -pitch, (arr.n_rows + 1) * pitch) / pitch)
+        k_hi = np.floor(np.clip(y_max, -pitch, (arr.n_rows + 1) * pitch) / pitch)
+        for k_all, idx in ((k_lo, None), (k_hi, np.nonzero(k_hi != k_lo)[0])):
+            k = k_all if idx is None else k_all[idx]
+            dd = denom if idx is None else denom[idx]
+            n0 = num0 if (idx is None or np.ndim(num0) == 0 or len(num0) == 1) else num0[idx]
+            with np.errstate(divide='ignore', invalid='ignore'):
+                tk = (ct * h_lo - st * pitch * k + n0) / dd
+            y0 = oy if (idx is None or len(oy) == 1) else oy[idx]
+            x0 = ox if (idx is None or len(ox) == 1) else ox[idx]
+            ddy = dy if idx is None else dy[idx]
+            ddx = dx if idx is None else dx[idx]
+            yk = y0 + tk * ddy - k * pitch
+            xk = x0 + tk * ddx
+            cur = best if idx is None else best[idx]
+            ok = ((k >= 0) & (k < arr.n_rows) & (tk > 0) & (tk < cur) & (yk >= 0)
+                  & (yk <= g.depth_m) & (xk >= 0) & (xk <= arr.row_length_m)
+                  & (np.mod(xk, table_pitch) <= g.table_length_m))
+            where = np.nonzero(ok)[0] if idx is None else idx[ok]
+            best[where] = tk[ok]
+            k_best[where] = k[ok]
+            x_best[where] = xk[ok]
+            w_best[where] = yk[ok] / ct
+        hit = np.nonzero(k_best >= 0)[0]
         idx = sel[hit]
         t[idx] = best[hit]
         kind[idx] = KIND_PANEL
         obj[idx] = arr.index
-        row[idx] = kbest[hit]
-        x_m[idx] = xbest[hit]
-        w_m[idx] = wbest[hit]
+        row[idx] = k_best[hit]
+        x_m[idx] = x_best[hit]
+        w_m[idx] = w_best[hit]
 
     @staticmethod
     def _intersect_building(b: Building, o: np.ndarray, d: np.ndarray, sel: np.ndarray,
@@ -633,7 +658,7 @@ class Scene:
         if len(pan) == 0:
             return bits
         table, col, up = self._module_index(hits, pan)
-        g_up = np.array([self.arrays[i].geometry.modules_up for i in hits.obj[pan]])
+        g_up = np.array([arr.geometry.modules_up for arr in self.arrays])[hits.obj[pan]]
         module = col * g_up + up
         bits[pan] = ((hits.row[pan].astype(np.int64) & 0xFFFF) << 20) \
             | ((table & 0xFFF) << 8) | (module & 0xFF)
@@ -708,7 +733,8 @@ class Scene:
         grass_t = cfg.grass_temperature_c + 1.8 * tex[:, 2]
         temp = grass * grass_t + (1.0 - grass) * soil_t
         # tracks and roads: bands on the block borders, in the site frame
-        sx, sy = p[:, :2] @ self._site_x, p[:, :2] @ self._site_y
+        sx = p[:, :2] @ self._site_x - self._site_origin[0]
+        sy = p[:, :2] @ self._site_y - self._site_origin[1]
         bx, by = cfg.block_size_m
         half = fp / 2.0
         road_fx = np.zeros(len(p))
@@ -738,9 +764,16 @@ class Scene:
             m = ai == a
             arr = self.arrays[a]
             g = arr.geometry
-            key = (np.int64(self.seed), np.int64(a), rows[m], table[m], col[m], up[m])
-            mod_t = arr.temperature_c + cfg.module_sigma_c * _gauss(hash_uniform(*key, 1),
-                                                                    hash_uniform(*key, 2))
+            # module-level randoms on the unique modules in view (a few hundred), then spread
+            mkey = (np.int64(a) << 36) | (rows[m].astype(np.int64) << 20) | (table[m] << 8) \
+                | (col[m] * g.modules_up + up[m])
+            uniq, inv = np.unique(mkey, return_inverse=True)
+            seed = np.int64(self.seed)
+
+            def rnd(salt: int, uniq=uniq, inv=inv, seed=seed) -> np.ndarray:
+                return hash_uniform(seed, uniq, np.int64(salt))[inv]
+
+            mod_t = arr.temperature_c + cfg.module_sigma_c * _gauss(rnd(1), rnd(2))
             # position inside the module (metres): along the row u, up the slope v
             tp = g.table_length_m + g.table_gap_m
             u = hits.x_m[pan][m] - table[m] * tp - col[m] * (g.module_width_m + g.module_gap_m)
@@ -750,18 +783,17 @@ class Scene:
                              g.cells_across - 1)
             cell_v = np.clip(np.floor(v / g.module_length_m * g.cells_along), 0,
                              g.cells_along - 1)
-            ckey = (*key, cell_u.astype(np.int64), cell_v.astype(np.int64))
-            cell_t = mod_t + cfg.cell_sigma_c * (hash_uniform(*ckey, 3) - 0.5) * 3.46
-            hot = hash_uniform(*key, 4) < cfg.hot_cell_probability
-            hot_cell = hot & (cell_u == np.floor(hash_uniform(*key, 5) * g.cells_across)) \
-                & (cell_v == np.floor(hash_uniform(*key, 6) * g.cells_along))
+            ckey = (mkey << 12) | (cell_v * g.cells_across + cell_u).astype(np.int64)
+            cell_t = mod_t + cfg.cell_sigma_c * (hash_uniform(ckey ^ seed) - 0.5) * 3.46
+            hot = rnd(4) < cfg.hot_cell_probability
+            hot_cell = hot & (cell_u == np.floor(rnd(5) * g.cells_across)) \
+                & (cell_v == np.floor(rnd(6) * g.cells_along))
             lo_c, hi_c = cfg.hot_cell_excess_c
-            cell_t = cell_t + hot_cell * (lo_c + (hi_c - lo_c) * hash_uniform(*key, 7))
-            sub = hash_uniform(*key, 8) < cfg.hot_substring_probability
-            third = np.floor(hash_uniform(*key, 9) * 3)
-            in_sub = sub & (np.floor(cell_u / g.cells_across * 3) == third)
+            cell_t = cell_t + hot_cell * (lo_c + (hi_c - lo_c) * rnd(7))
+            sub = rnd(8) < cfg.hot_substring_probability
+            in_sub = sub & (np.floor(cell_u / g.cells_across * 3) == np.floor(rnd(9) * 3))
             lo_s, hi_s = cfg.hot_substring_excess_c
-            cell_t = cell_t + in_sub * (lo_s + (hi_s - lo_s) * hash_uniform(*key, 10))
+            cell_t = cell_t + in_sub * (lo_s + (hi_s - lo_s) * rnd(10))
             # warmer towards the top of the table (convection), cooler at oblique view (sky)
             cell_t = cell_t + 1.5 * (hits.w_m[pan][m] / g.slope_length_m - 0.5)
             mw, ml = g.module_width_m, g.module_length_m
@@ -793,6 +825,15 @@ class Scene:
             tilt = math.radians(arr.geometry.tilt_deg)
             table[arr.index] = -math.sin(tilt) * y_ax + np.array([0.0, 0.0, math.cos(tilt)])
         return table[ai]
+
+
+def _site_origin(config: SceneConfig, extent_en_m: tuple[float, ...]) -> tuple[float, float]:
+    """Site-frame corner of block (0, 0), placed so that the extent's centre is that block's."""
+    a = math.radians(config.row_azimuth_deg)
+    c = np.array([(extent_en_m[0] + extent_en_m[2]) / 2, (extent_en_m[1] + extent_en_m[3]) / 2])
+    bx, by = config.block_size_m
+    return (float(c @ [-math.cos(a), math.sin(a)]) - bx / 2,
+            float(c @ [-math.sin(a), -math.cos(a)]) - by / 2)
 
 
 def _gauss(u1: np.ndarray, u2: np.ndarray) -> np.ndarray:

@@ -11,6 +11,8 @@ On disk (beside the bag, ``<output>/truth/``, see :func:`save_truth` / :func:`lo
   (``stamp_ns,latitude_deg,longitude_deg,altitude_m,qx,qy,qz,qw``, quaternion = optical -> ENU,
   ellipsoidal altitude) with the exact pose at every image stamp, plus extra columns
   ``east_m,north_m,up_m,strip`` (strip -1 = turn image).
+* ``priors.csv``: the export contract with the raw GNSS/attitude prior at every image stamp (the
+  baseline the evaluator compares against).
 * ``scene.json``: ``format`` (``pv_thermal_truth/1``), ``seed``, ``scene`` (SceneConfig as a dict),
   ``extent_en_m``, ``enu_origin`` (latitude_deg, longitude_deg, altitude_m),
   ``mean_ground_height_m``, ``intrinsics`` (width_px, height_px, fx_px, fy_px, cx_px, cy_px,
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -95,9 +98,10 @@ class GroundTruth:
         return out
 
 
-def save_truth(directory: Path, truth: GroundTruth, *, seed: int, survey: dict | None = None
-               ) -> None:
-    """Write ``cameras.csv`` and ``scene.json`` into ``directory`` (created)."""
+def save_truth(directory: Path, truth: GroundTruth, *, seed: int, survey: dict | None = None,
+               priors: Mapping[int, CameraPose] | None = None) -> None:
+    """Write ``cameras.csv``, ``scene.json`` and (given ``priors``, stamp -> prior pose)
+    ``priors.csv`` into ``directory`` (created)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     stamps = truth.stamps_ns
@@ -107,6 +111,10 @@ def save_truth(directory: Path, truth: GroundTruth, *, seed: int, survey: dict |
                 'up_m': f'{p.position_enu_m[2]:.5f}', 'strip': str(truth.strips.get(s, 0))})
             for s, p, r in zip(stamps, poses, camera_rows(stamps, poses, truth.enu), strict=True)]
     write_cameras_csv(directory / 'cameras.csv', rows, TRUTH_EXTRA_COLUMNS)
+    if priors is not None:
+        p_stamps = sorted(priors)
+        write_cameras_csv(directory / 'priors.csv',
+                          camera_rows(p_stamps, [priors[s] for s in p_stamps], truth.enu))
     k = truth.intrinsics
     doc = {
         'format': TRUTH_FORMAT,
