@@ -9,7 +9,7 @@ def main(args: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from ..core.errors import ConfigError
+    from ..core.errors import ConfigError, PvThermalError
     from ..ros.node import MatcherNode
 
     rclpy.init(args=args)
@@ -17,6 +17,10 @@ def main(args: list[str] | None = None) -> int:
         node = MatcherNode()
     except ConfigError as exc:
         print(f'matcher_node: invalid parameter: {exc}', file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    except PvThermalError as exc:  # e.g. the MCAP log exists already
+        print(f'matcher_node: {exc}', file=sys.stderr)
         rclpy.try_shutdown()
         return 2
     try:

@@ -156,6 +156,11 @@ class FrameAssembler:
         return self._intrinsics
 
     @property
+    def has_camera_info(self) -> bool:
+        """True once a camera_info's intrinsics were set."""
+        return self._have_camera_info
+
+    @property
     def pending(self) -> int:
         """Images waiting for their GNSS/attitude (or camera_info)."""
         return len(self._pending)

@@ -15,6 +15,7 @@ import collections
 import dataclasses
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -162,56 +163,42 @@ class MatcherNode(Node):
         with self._lock:
             self._assembler.count_drop(stamp, f'{kind}_invalid', str(exc))
 
+    def _handle(self, kind: str, data: bytes, decode: Callable[[bytes], Any],
+                feed: Callable[[Any], list[Frame]], received_ns: int | None = None) -> None:
+        """Log, decode (a bad message is counted), feed the assembler, queue what completed."""
+        self._log_input(kind, data)
+        try:
+            value = decode(data)
+        except InputError as exc:
+            self._reject(kind, data, exc)
+        else:
+            with self._lock:
+                frames = feed(value)
+            self._submit(frames, received_ns)
+        self._warn_drops()
+
     def _on_image(self, data: bytes) -> None:
         received = time.monotonic_ns()
-        self._log_input('image', data)
-        try:
-            img = convert.image_from_cdr(data, self._input_types['image'])
-        except InputError as exc:
-            self._reject('image', data, exc)
-        else:
-            with self._lock:
-                frames = self._assembler.add_image(img.stamp_ns, img.image, img.encoding,
-                                                   img.frame_id)
-            self._submit(frames, received)
-        self._warn_drops()
+        self._handle('image', data,
+                     lambda d: convert.image_from_cdr(d, self._input_types['image']),
+                     lambda img: self._assembler.add_image(img.stamp_ns, img.image,
+                                                           img.encoding, img.frame_id),
+                     received)
 
     def _on_fix(self, data: bytes) -> None:
-        self._log_input('fix', data)
-        try:
-            fix = convert.fix_from_cdr(data)
-        except InputError as exc:
-            self._reject('fix', data, exc)
-        else:
-            with self._lock:
-                frames = self._assembler.add_fix(fix)
-            self._submit(frames)
-        self._warn_drops()
+        self._handle('fix', data, convert.fix_from_cdr, self._assembler.add_fix)
 
     def _on_attitude(self, data: bytes) -> None:
-        self._log_input('attitude', data)
-        try:
-            att = convert.attitude_from_cdr(data, self.settings.node.attitude_source)
-        except InputError as exc:
-            self._reject('attitude', data, exc)
-        else:
-            with self._lock:
-                frames = self._assembler.add_attitude(att)
-            self._submit(frames)
-        self._warn_drops()
+        source = self.settings.node.attitude_source
+        self._handle('attitude', data, lambda d: convert.attitude_from_cdr(d, source),
+                     self._assembler.add_attitude)
 
     def _on_camera_info(self, data: bytes) -> None:
-        self._log_input('camera_info', data)
-        try:
-            intr = convert.intrinsics_from_cdr(data)
-        except InputError as exc:
-            self._reject('camera_info', data, exc)
-        else:
-            with self._lock:
-                changed = intr != self._assembler.intrinsics
-                frames = self._assembler.set_intrinsics(intr) if changed else []
-            self._submit(frames)
-        self._warn_drops()
+        # camera_info usually repeats unchanged with every image: only a change matters.
+        self._handle('camera_info', data, convert.intrinsics_from_cdr,
+                     lambda intr: [] if (self._assembler.has_camera_info
+                                         and intr == self._assembler.intrinsics)
+                     else self._assembler.set_intrinsics(intr))
 
     def _submit(self, frames: list[Frame], received_ns: int | None = None) -> None:
         for frame in frames:
@@ -256,11 +243,12 @@ class MatcherNode(Node):
             result.stats.dropped_frames = self._dropped_total()
             now = self.get_clock().now().nanoseconds
             outputs = self._encoder.encode_frame(result, stamp_ns=now)
+            # Logged (and flushed) before publishing: whatever a subscriber saw is in the file.
+            if self._log is not None:
+                self._log.write_encoded(outputs, log_time_ns=now)
             for out in outputs:
                 self._pubs[out.name].publish(out.data)
             self._latencies_ms.append((time.monotonic_ns() - item.received_ns) / 1e6)
-            if self._log is not None:
-                self._log.write_encoded(outputs, log_time_ns=now)
         except Exception as err:  # noqa: BLE001 - publishing must not kill the worker
             self._errors['publish_error'] += 1
             self._throttled_error('publish_error', f'cannot publish frame outputs: {err!r}')

@@ -18,6 +18,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..core.errors import BagError
+from ..io import encode
 from . import convert
 
 _NS = 1_000_000_000
@@ -58,35 +59,27 @@ class ReplayOptions:
 
 
 def iter_bag_raw(path: str | Path, topics: Iterable[str] = ()) -> Iterator[RawMessage]:
-    """Messages of a ROS 2 MCAP bag (a .mcap file or a rosbag2 folder) in file order."""
-    from ..io.mcap_log import iter_mcap_log
+    """Messages of a ROS 2 MCAP bag (a .mcap file or a rosbag2 folder) in log-time order, read
+    with io.bags and serialized back to CDR (the same bytes a recorder stored)."""
+    from ..io.bags import iter_bag
 
-    p = Path(path)
-    if p.is_dir():
-        files = sorted(p.glob('*.mcap'))
-        if not files:
-            msg = f'{p} holds no .mcap file'
-            raise BagError(msg)
-        p = files[0]
-    if not p.exists():
-        msg = f'bag {p} does not exist'
-        raise BagError(msg)
-    wanted = set(topics)
-    for m in iter_mcap_log(p):
-        if not wanted or m.topic in wanted:
-            yield RawMessage(m.topic, m.typename, m.log_time_ns, m.data)
+    for m in iter_bag(path, topics=tuple(topics) or None):
+        try:
+            data = encode.serialize(m.message, m.msgtype)
+        except KeyError:
+            msg = f'{path}: cannot replay {m.topic}: message type {m.msgtype} is not known'
+            raise BagError(msg) from None
+        yield RawMessage(m.topic, m.msgtype, m.log_time_ns, data)
 
 
 class BagReplayer(Node):
-    """A node that plays one bag. ``messages`` defaults to reading ``bag`` with io.bags."""
+    """A node that plays one bag (read with io.bags)."""
 
     def __init__(self, bag: str | Path, options: ReplayOptions | None = None, *,
-                 messages: Callable[[], Iterable[RawMessage]] | None = None,
                  node_name: str = 'replay_bag', **kwargs: Any) -> None:
         super().__init__(node_name, **kwargs)
         self.bag = Path(bag)
         self.options = options or ReplayOptions()
-        self._messages = messages or (lambda: iter_bag_raw(self.bag, self.options.topics))
         o = self.options
         self._qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=o.depth,
                                reliability=ReliabilityPolicy.RELIABLE if o.reliable
@@ -99,6 +92,16 @@ class BagReplayer(Node):
 
             self._clock_pub = self.create_publisher(Clock, '/clock', 10)
         self.published = 0
+        self._topics: dict[str, str] | None = None
+
+    def topics(self) -> dict[str, str]:
+        """Topic -> type of what will be played (the bag's summary, selection applied)."""
+        if self._topics is None:
+            from ..io.bags import bag_topics
+
+            self._topics = {t: ty for t, ty in bag_topics(self.bag).items()
+                            if not self.options.topics or t in self.options.topics}
+        return self._topics
 
     def _publisher(self, topic: str, typename: str) -> Any:
         key = (topic, typename)
@@ -112,10 +115,7 @@ class BagReplayer(Node):
     def prepare(self) -> list[str]:
         """Create every publisher up front (one pass over the bag's topics) and wait for them to
         be matched; returns the topics that still have no subscriber."""
-        seen: dict[tuple[str, str], None] = {}
-        for m in self._messages():
-            seen.setdefault((m.topic, m.typename))
-        for topic, typename in seen:
+        for topic, typename in self.topics().items():
             self._publisher(topic, typename)
         deadline = time.monotonic() + self.options.wait_for_subscribers_s
         while True:
@@ -147,7 +147,7 @@ class BagReplayer(Node):
         first_ns = None
         wall0 = 0.0
         next_clock = 0.0
-        for m in self._messages():
+        for m in iter_bag_raw(self.bag, self.options.topics):
             if not should_continue():
                 return
             if first_ns is None:
@@ -170,12 +170,3 @@ class BagReplayer(Node):
                 time.sleep(min(wait, 0.1))
             self._publisher(m.topic, m.typename).publish(m.data)
             self.published += 1
-
-
-def topic_types(messages: Iterable[RawMessage]) -> dict[str, str]:
-    """Topic -> message type of a message stream (for --list)."""
-    out: dict[str, str] = {}
-    for m in messages:
-        out.setdefault(m.topic, m.typename)
-    return out
-

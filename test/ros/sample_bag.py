@@ -1,0 +1,157 @@
+"""A tiny simulated survey bag with bad messages mixed in, and the offline reference on it.
+
+The bag (10 images, 2 strips of 4 plus turns, raw rgb8, ~10 MB) is written with io.bags like
+``simulate_flight`` would, then copied message by message into a second ROS 2 MCAP with these
+injected, each of which the node must count and survive:
+
+* a duplicate image (same stamp, right after it) and an out-of-order image (an older stamp);
+* an image whose ``step`` does not fit its data, and one with an unknown encoding;
+* a NavSatFix with NaN latitude, and one with STATUS_NO_FIX;
+* an extra image between two real ones whose attitude samples were removed (missing attitude).
+
+:func:`offline_results` runs the same core the bag processor runs (io.decode ->
+core.sync.FrameAssembler -> core.pipeline.Pipeline) over that bag: the live node must match it.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pv_thermal_matcher.core.sync import FrameAssembler
+from pv_thermal_matcher.core.types import FrameResult
+from pv_thermal_matcher.io import decode, encode
+from pv_thermal_matcher.io.bags import (
+    TOPIC_ATTITUDE,
+    TOPIC_CAMERA_INFO,
+    TOPIC_GNSS,
+    TOPIC_IMAGE,
+    iter_bag,
+    write_survey_bag,
+)
+from pv_thermal_matcher.io.mcap_log import McapLog
+
+MS = 1_000_000
+S = 1_000_000_000
+
+#: What the injected messages must produce (FrameAssembler drop reasons).
+EXPECTED_DROPS = {'image_duplicate': 1, 'image_out_of_order': 1, 'image_invalid': 2,
+                  'fix_invalid': 2, 'attitude_out_of_tolerance': 1}
+
+
+@dataclass(frozen=True)
+class SampleBag:
+    path: Path
+    image_stamps_ns: tuple[int, ...]  # the real images, all of which must give tie points
+
+
+def _stamp(msg) -> int:
+    return decode.header_stamp_ns(msg)
+
+
+def write_sample_bag(directory: Path, *, seed: int = 1) -> SampleBag:
+    from pv_thermal_matcher.sim.flight import FlightConfig
+    from pv_thermal_matcher.sim.survey import SurveyConfig, simulate
+
+    directory.mkdir(parents=True, exist_ok=True)
+    good = directory / 'good.mcap'
+    survey = simulate(SurveyConfig(seed=seed, flight=FlightConfig(strips=2, images_per_strip=4)))
+    write_survey_bag(survey, good, single_file=True)
+    msgs = list(iter_bag(good))
+    images = [m for m in msgs if m.topic == TOPIC_IMAGE]
+    stamps = [_stamp(m.message) for m in images]
+    # The extra image without attitude: between two real images far enough apart that removing
+    # the attitude within 0.25 s of it leaves their own brackets (0.1 s tolerance) intact.
+    k = next(i for i in range(3, len(stamps) - 1) if stamps[i + 1] - stamps[i] > 0.8 * S)
+    gap_ns = (stamps[k] + stamps[k + 1]) // 2
+    injected: list[tuple[int, str, str, object]] = []
+
+    def inject(after_log_ns: int, topic: str, msg) -> None:
+        injected.append((after_log_ns, topic, msg.__msgtype__, msg))
+
+    img = {i: m for i, m in enumerate(images)}
+    inject(img[2].log_time_ns + MS, TOPIC_IMAGE, img[2].message)  # duplicate stamp
+    inject(img[3].log_time_ns + MS, TOPIC_IMAGE, img[2].message)  # out of order
+    bad_step = copy.deepcopy(img[4].message)
+    bad_step.step -= 1
+    inject(img[4].log_time_ns + MS, TOPIC_IMAGE, bad_step)
+    bad_enc = copy.deepcopy(img[5].message)
+    bad_enc.encoding = 'yuv422'
+    inject(img[5].log_time_ns + MS, TOPIC_IMAGE, bad_enc)
+    no_att = copy.deepcopy(img[k].message)
+    no_att.header.stamp = encode.time_msg(gap_ns)
+    inject(gap_ns + 60 * MS, TOPIC_IMAGE, no_att)
+    fixes = [m for m in msgs if m.topic == TOPIC_GNSS]
+    nan_fix = copy.deepcopy(fixes[8].message)
+    nan_fix.latitude = math.nan
+    inject(fixes[8].log_time_ns + MS, TOPIC_GNSS, nan_fix)
+    no_fix = copy.deepcopy(fixes[20].message)
+    no_fix.status.status = -1
+    inject(fixes[20].log_time_ns + MS, TOPIC_GNSS, no_fix)
+
+    out = directory / 'sample.mcap'
+    rows = [(m.log_time_ns, m.topic, m.msgtype, m.message) for m in msgs
+            if not (m.topic == TOPIC_ATTITUDE
+                    and abs(_stamp(m.message) - gap_ns) < 250 * MS)]
+    rows += injected
+    rows.sort(key=lambda r: r[0])
+    with McapLog(out) as log:
+        for log_ns, topic, typename, msg in rows:
+            log.write_input(topic, typename, encode.serialize(msg, typename), log_ns)
+    good.unlink()
+    return SampleBag(out, tuple(stamps))
+
+
+def offline_results(path: Path) -> tuple[list[FrameResult], dict[str, int]]:
+    """The bag processor's composition on a bag: frame results and the assembler's drops."""
+    from pv_thermal_matcher.core.errors import InputError
+    from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
+
+    asm = FrameAssembler()
+    pipe = Pipeline(PipelineConfig())
+    results: list[FrameResult] = []
+    kinds = {TOPIC_IMAGE: 'image', TOPIC_GNSS: 'fix', TOPIC_ATTITUDE: 'attitude',
+             TOPIC_CAMERA_INFO: 'camera_info'}
+    for m in iter_bag(path):
+        kind = kinds[m.topic]
+        try:
+            if kind == 'image':
+                image, encoding = decode.image_from_msg(m.message)
+                frames = asm.add_image(_stamp(m.message), image, encoding,
+                                       decode.header_frame_id(m.message))
+            elif kind == 'fix':
+                frames = asm.add_fix(decode.gnss_fix_from_msg(m.message))
+            elif kind == 'attitude':
+                frames = asm.add_attitude(decode.attitude_from_quaternion_msg(m.message))
+            else:
+                intr = decode.intrinsics_from_camera_info_msg(m.message)
+                frames = [] if asm.has_camera_info and intr == asm.intrinsics \
+                    else asm.set_intrinsics(intr)
+        except InputError as exc:
+            asm.count_drop(_stamp(m.message), f'{kind}_invalid', str(exc))
+            continue
+        results += [pipe.process(f) for f in frames]
+    results += [pipe.process(f) for f in asm.flush()]
+    return results, dict(asm.drops)
+
+
+def tie_point_rows(tie_points) -> list[tuple]:
+    """Comparable rows of TiePoint messages or core TiePoints: id, kind, observations (float32
+    pixels, as on the wire) and position."""
+    rows = []
+    for tp in tie_points:
+        if hasattr(tp, 'track_id') and hasattr(tp, 'triangulated'):  # a message
+            obs = tuple((o.stamp.sec * S + o.stamp.nanosec, float(np.float32(o.u_px)),
+                         float(np.float32(o.v_px))) for o in tp.observations)
+            pos = (tp.position.x, tp.position.y, tp.position.z) if tp.triangulated else None
+        else:
+            obs = tuple((o.stamp_ns, float(np.float32(o.u_px)), float(np.float32(o.v_px)))
+                        for o in tp.observations)
+            p = tp.position_enu_m
+            pos = None if p is None or not np.isfinite(p).all() else tuple(float(v) for v in p)
+        rows.append((int(tp.track_id), int(tp.kind), obs, pos))
+    return rows
