@@ -1,0 +1,171 @@
+"""Benchmark of the incremental aerial triangulation (core/smoother.py) on simulated surveys.
+
+Two sources of tie points:
+
+* ``--ties synthetic`` (default): the simulator's flight, GNSS/attitude priors and 3D scene, with
+  tie observations made from the truth (pixel noise, a fraction of whole-module mismatches), so
+  the smoother is measured on its own, independent of the matching front end.
+* ``--ties frontend``: the whole Pipeline (rendered images -> Frontend -> Smoother).
+
+Per survey size it prints: camera position RMSE per axis after a best-fit similarity and rotation
+error median/p95 after its rotation (incremental, after the global refinement, and for batch LM
+from the priors on the same tie points), the raw GNSS/attitude baseline, per-image update time
+p50/p95/max, the global refinement time and the peak RSS. Each size runs in its own process so
+the peak RSS is that size's.
+
+    nice -n 10 .venv/bin/python bench/bench_triangulation.py --images 120 1000
+    nice -n 10 .venv/bin/python bench/bench_triangulation.py --images 120 --ties frontend
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from synthetic_ties import sim_survey_ties, similarity_errors  # noqa: E402
+
+# images -> (strips, straight images per strip); two turn images per strip end come on top.
+SIZES = {54: (4, 12), 120: (6, 18), 200: (8, 23), 1000: (10, 98), 3767: (20, 186)}
+
+
+def _survey(images: int, seed: int):
+    from pv_thermal_matcher.sim.flight import FlightConfig
+    from pv_thermal_matcher.sim.survey import SurveyConfig, simulate
+
+    strips, per_strip = SIZES[images]
+    return simulate(SurveyConfig(seed=seed, flight=FlightConfig(strips=strips,
+                                                                images_per_strip=per_strip)))
+
+
+def _score(est, truth_poses) -> dict:
+    pos = np.array([e.position_enu_m for e in est])
+    true = np.array([t.position_enu_m for t in truth_poses])
+    rmse, rot = similarity_errors(pos, true, [e.enu_from_optical for e in est],
+                                  [t.enu_from_optical for t in truth_poses])
+    absolute = np.sqrt(((pos - true) ** 2).mean(0))
+    return {'sim_rmse_m': rmse.round(4).tolist(), 'abs_rmse_m': absolute.round(3).tolist(),
+            'rot_med_deg': round(float(np.median(rot)), 4),
+            'rot_p95_deg': round(float(np.percentile(rot, 95)), 4)}
+
+
+def run_one(images: int, ties: str, seed: int, outliers: float, points: int) -> dict:
+    from pv_thermal_matcher.core.config import SmootherConfig
+    from pv_thermal_matcher.core.smoother import Smoother
+
+    survey = _survey(images, seed)
+    truth = list(survey.true_poses)
+    out: dict = {'images': len(survey), 'ties': ties}
+    out['gnss'] = _score([survey.prior(i).pose for i in range(len(survey))], truth)
+    times: list[float] = []
+    t_start = time.perf_counter()
+    if ties == 'synthetic':
+        data = sim_survey_ties(survey, new_points_per_image=points, outlier_fraction=outliers,
+                               pixel_sigma_px=0.5, seed=seed)
+        out['obs_per_image'] = round(data.total_observations / len(survey), 1)
+        out['outlier_fraction'] = round(data.outlier_observations / data.total_observations, 3)
+        sm = Smoother(SmootherConfig(pixel_sigma_px=0.5))
+        t_start = time.perf_counter()
+        for im in data.images:
+            up = sm.add_image(im.stamp_ns, im.prior, data.intrinsics, im.observations)
+            times.append(up.time_ms)
+    else:
+        from pv_thermal_matcher.core.pipeline import Pipeline
+
+        pipe = Pipeline()
+        sm = pipe.smoother
+        frontend_ms = []
+        for f in survey.frames():
+            r = pipe.process(f.as_frame())
+            times.append(r.stats.time_smoother_ms)
+            frontend_ms.append(r.stats.time_total_ms - r.stats.time_smoother_ms)
+        out['frontend_ms_p50'] = round(float(np.percentile(frontend_ms, 50)), 1)
+        out['obs_per_image'] = round(sm.observation_counts()[0] / len(survey), 1)
+    out['incremental_s'] = round(time.perf_counter() - t_start, 1)
+    est = sm.camera_estimates()
+    out['update_ms'] = {'p50': round(float(np.percentile(times, 50)), 1),
+                        'p95': round(float(np.percentile(times, 95)), 1),
+                        'max': round(float(np.max(times)), 1)}
+    out['incremental'] = _score([e.pose for e in est], truth)
+    out['incremental']['aligned'] = sum(e.aligned for e in est)
+    t0 = time.perf_counter()
+    up = sm.refine()
+    out['refine_s'] = round(time.perf_counter() - t0, 2)
+    est = sm.camera_estimates()
+    out['refined'] = _score([e.pose for e in est], truth)
+    out['refined']['aligned'] = sum(e.aligned for e in est)
+    out['refined']['rejected'] = up.rejected_post_adjustment
+    total, used = sm.observation_counts()
+    out['observations_total_used'] = [total, used]
+    out['peak_rss_mb_before_batch'] = round(
+        resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 0)
+    t0 = time.perf_counter()
+    sm.batch_adjust()
+    out['batch_s'] = round(time.perf_counter() - t0, 2)
+    est = sm.camera_estimates()
+    out['batch'] = _score([e.pose for e in est], truth)
+    out['batch']['aligned'] = sum(e.aligned for e in est)
+    out['peak_rss_mb'] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 0)
+    return out
+
+
+def _table(results: list[dict]) -> str:
+    rows = ['| images | ties | obs/img | stage | aligned | X/Y/Z m after sim. | abs X/Y/Z m '
+            '| rot med/p95 deg | time |',
+            '|---|---|---|---|---|---|---|---|---|']
+    for r in results:
+        for stage, timing in (('gnss prior', ''),
+                              ('incremental', f"update p50 {r['update_ms']['p50']} / p95 "
+                                              f"{r['update_ms']['p95']} / max "
+                                              f"{r['update_ms']['max']} ms"),
+                              ('refined', f"{r['refine_s']} s"),
+                              ('batch LM', f"{r['batch_s']} s")):
+            key = {'gnss prior': 'gnss', 'batch LM': 'batch'}.get(stage, stage)
+            s = r[key]
+            rows.append(f"| {r['images']} | {r['ties']} | {r['obs_per_image']} | {stage} | "
+                        f"{s.get('aligned', '')} | {'/'.join(f'{v:.3f}' for v in s['sim_rmse_m'])}"
+                        f" | {'/'.join(f'{v:.2f}' for v in s['abs_rmse_m'])} | "
+                        f"{s['rot_med_deg']:.3f}/{s['rot_p95_deg']:.3f} | {timing} |")
+        rows.append(f"| {r['images']} | | | peak RSS {r['peak_rss_mb']:.0f} MB "
+                    f"({r['peak_rss_mb_before_batch']:.0f} before batch) | | observations "
+                    f"total/used {r['observations_total_used']} | | | |")
+    return '\n'.join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap.add_argument('--images', type=int, nargs='+', default=[120], choices=sorted(SIZES))
+    ap.add_argument('--ties', choices=('synthetic', 'frontend'), default='synthetic')
+    ap.add_argument('--outliers', type=float, default=0.1, help='synthetic: wrong fraction')
+    ap.add_argument('--points', type=int, default=150, help='synthetic: new points per image')
+    ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--one', action='store_true', help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.one:
+        print(json.dumps(run_one(args.images[0], args.ties, args.seed, args.outliers,
+                                 args.points)))
+        return 0
+    results = []
+    for n in args.images:
+        cmd = [sys.executable, __file__, '--one', '--images', str(n), '--ties', args.ties,
+               '--outliers', str(args.outliers), '--points', str(args.points),
+               '--seed', str(args.seed)]
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            print(proc.stderr, file=sys.stderr)
+            return proc.returncode
+        results.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        print(json.dumps(results[-1]), flush=True)
+    print(_table(results))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
