@@ -89,6 +89,44 @@ def _ou(rng: np.random.Generator, n: int, dt_s: float, tau_s: float, sigma: floa
     return out
 
 
+class _TrackEmitter:
+    """Turns sightings into frontend-like observations: a track starts (with the earlier
+    sighting, as the frontend emits the neighbour's observation) when a second image sees its
+    point. Adds pixel noise and wrong observations (whole-module shifts of 20-60 px, the
+    repetitive-grid mismatches)."""
+
+    def __init__(self, rng: np.random.Generator, pixel_sigma_px: float,
+                 outlier_fraction: float) -> None:
+        self.rng = rng
+        self.sigma = pixel_sigma_px
+        self.outlier_fraction = outlier_fraction
+        self.pending: dict[int, tuple[int, float, float, bool]] = {}
+        self.started: set[int] = set()
+        self.outliers = 0
+
+    def observe(self, stamp_ns: int, ids: np.ndarray, uv_px: np.ndarray,
+                kinds: np.ndarray) -> list[SyntheticObservation]:
+        rng = self.rng
+        noisy = uv_px + rng.normal(0.0, self.sigma, uv_px.shape)
+        wrong = rng.random(len(ids)) < self.outlier_fraction
+        shift = rng.choice([-1.0, 1.0], (len(ids), 2)) * rng.uniform(20.0, 60.0, (len(ids), 2))
+        noisy[wrong] += shift[wrong]
+        obs: list[SyntheticObservation] = []
+        for j, (u, v), bad, kind in zip(map(int, ids), noisy, wrong, kinds):
+            kind = TieKind(int(kind))
+            if j not in self.started:
+                if j not in self.pending:
+                    self.pending[j] = (stamp_ns, float(u), float(v), bool(bad))
+                    continue
+                s0, u0, v0, bad0 = self.pending.pop(j)
+                obs.append(SyntheticObservation(j, kind, s0, u0, v0))
+                self.outliers += bad0
+                self.started.add(j)
+            obs.append(SyntheticObservation(j, kind, stamp_ns, float(u), float(v)))
+            self.outliers += bool(bad)
+        return obs
+
+
 def make_survey(*, strips: int = 4, per_strip: int = 25, altitude_m: float = 40.0,
                 front_overlap: float = 0.8, side_overlap: float = 0.7, turn_images: int = 2,
                 points_per_m2: float = 0.6, detect_probability: float = 0.7,
@@ -122,33 +160,13 @@ def make_survey(*, strips: int = 4, per_strip: int = 25, altitude_m: float = 40.
     wander = _ou(rng, n, interval_s, gnss_wander_tau_s, gnss_wander_sigma_m)
     stamps = [1_700_000_000_000_000_000 + int(i * interval_s * 1e9) for i in range(n)]
 
-    # landmark -> (stamp, u, v, is_outlier) of a sighting whose track has not started yet
-    last_seen: dict[int, tuple[int, float, float, bool]] = {}
-    started: set[int] = set()
-    images, outliers = [], 0
+    emit = _TrackEmitter(rng, pixel_sigma_px, outlier_fraction)
+    images = []
     for i, pose in enumerate(truth):
         uv, depth = pose.project(landmarks, intr)
         vis = np.flatnonzero(intr.contains(uv, 2.0) & (depth > 0)
                              & (rng.random(count) < detect_probability))
-        obs: list[SyntheticObservation] = []
-        for j in map(int, vis):
-            u, v = uv[j] + rng.normal(0.0, pixel_sigma_px, 2)
-            wrong = bool(rng.random() < outlier_fraction)
-            if wrong:
-                # Repetitive-texture mismatch: a whole-module shift (~1-2 m on the ground).
-                shift = rng.choice([-1.0, 1.0], 2) * rng.uniform(20.0, 60.0, 2)
-                u, v = u + shift[0], v + shift[1]
-            kind = TieKind(int(kinds[j]))
-            if j not in started and j not in last_seen:
-                last_seen[j] = (stamps[i], float(u), float(v), wrong)
-                continue
-            if j not in started:
-                s0, u0, v0, wrong0 = last_seen.pop(j)
-                obs.append(SyntheticObservation(j, kind, s0, u0, v0))
-                outliers += wrong0
-                started.add(j)
-            obs.append(SyntheticObservation(j, kind, stamps[i], float(u), float(v)))
-            outliers += wrong
+        obs = emit.observe(stamps[i], vis, uv[vis], kinds[vis])
         gnss = pose.position_enu_m + offset + wander[i] + rng.normal(0.0, gnss_noise_m, 3)
         tilt = axis_angle_matrix(rng.normal(size=3), math.radians(attitude_sigma_deg)
                                  * abs(rng.normal()))
@@ -156,7 +174,7 @@ def make_survey(*, strips: int = 4, per_strip: int = 25, altitude_m: float = 40.
                           np.array([2.0, 2.0, 3.0]), attitude_sigma_deg)
         images.append(SyntheticImage(stamps[i], pose, prior, tuple(obs)))
     total = sum(len(im.observations) for im in images)
-    return SyntheticSurvey(intr, tuple(images), landmarks, outliers, total)
+    return SyntheticSurvey(intr, tuple(images), landmarks, emit.outliers, total)
 
 
 def fit_similarity(estimated_m: np.ndarray, truth_m: np.ndarray):
@@ -186,3 +204,52 @@ def similarity_errors(estimated_m: np.ndarray, truth_m: np.ndarray,
         c = (np.trace((rot @ re).T @ rt) - 1) / 2
         rot_err.append(math.degrees(math.acos(min(1.0, max(-1.0, c)))))
     return rmse, np.array(rot_err)
+
+
+def sim_survey_ties(survey, *, new_points_per_image: int = 60, detect_probability: float = 0.6,
+                    pixel_sigma_px: float = 0.5, outlier_fraction: float = 0.1,
+                    seed: int = 0) -> SyntheticSurvey:
+    """Tie points on the simulator's survey (pv_thermal_matcher.sim.survey.Survey): its true
+    poses, its GNSS/attitude priors (offset, wander, noise, attitude bias) and its 3D scene.
+
+    Every image adds ``new_points_per_image`` scene points (ray cast at random pixels); every
+    image observes the points within its view that no other surface hides (sim truth), each
+    with ``detect_probability``. No image is rendered.
+    """
+    rng = np.random.default_rng(seed)
+    intr = survey.intrinsics
+    truth = survey.truth
+    stamps = [int(s) for s in survey.stamps_ns]
+    cell = 10.0  # m, spatial hash of the points for the per-image visibility query
+    buckets: dict[tuple[int, int], list[int]] = {}
+    points: list[np.ndarray] = []
+    kinds: list[int] = []
+    emit = _TrackEmitter(rng, pixel_sigma_px, outlier_fraction)
+    images = []
+    reach = 0.75 * max(intr.width_px, intr.height_px) / intr.fx_px  # ground radius / height
+    for i, stamp in enumerate(stamps):
+        pose = survey.true_poses[i]
+        uv_new = rng.uniform([0.0, 0.0], [intr.width_px - 1.0, intr.height_px - 1.0],
+                             (new_points_per_image, 2))
+        hit = truth.raycast(stamp, uv_new)
+        sid = truth.surface_id(stamp, uv_new)
+        for p, k in zip(hit, sid):
+            if not np.all(np.isfinite(p)):
+                continue
+            buckets.setdefault((int(p[0] // cell), int(p[1] // cell)), []).append(len(points))
+            points.append(p)
+            kinds.append(0 if k == 0 else 1 + len(points) % 2)  # panels: line endpoints
+        radius = reach * (pose.position_enu_m[2] - survey.mean_ground_height_m) + cell
+        cx, cy = int(pose.position_enu_m[0] // cell), int(pose.position_enu_m[1] // cell)
+        r = int(radius // cell) + 1
+        cand = [j for dx in range(-r, r + 1) for dy in range(-r, r + 1)
+                for j in buckets.get((cx + dx, cy + dy), ())]
+        cand_a = np.array(cand, dtype=np.int64)
+        pts = np.array([points[j] for j in cand]).reshape(-1, 3)
+        vis = truth.visible(stamp, pts) & (rng.random(len(cand)) < detect_probability)
+        ids = cand_a[vis]
+        uv, _ = pose.project(pts[vis], intr)
+        obs = emit.observe(stamp, ids, uv, np.array([kinds[j] for j in ids], dtype=np.int64))
+        images.append(SyntheticImage(stamp, pose, survey.prior(i), tuple(obs)))
+    total = sum(len(im.observations) for im in images)
+    return SyntheticSurvey(intr, tuple(images), np.array(points), emit.outliers, total)

@@ -128,24 +128,6 @@ def _project(rotations: np.ndarray, centres: np.ndarray, cal: np.ndarray,
     return np.stack([u, v], axis=1), depth
 
 
-def _increment_error(delta_enu_m: np.ndarray):
-    """CustomFactor error of two poses: (t_j - t_i) - delta in ENU, with its Jacobians (a
-    translation perturbation of a Pose3 is in its body frame: d t = R d xi_t)."""
-    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians: list | None
-              ) -> np.ndarray:
-        keys = this.keys()
-        pi, pj = values.atPose3(keys[0]), values.atPose3(keys[1])
-        if jacobians is not None:
-            ji = np.zeros((3, 6))
-            ji[:, 3:] = -pi.rotation().matrix()
-            jj = np.zeros((3, 6))
-            jj[:, 3:] = pj.rotation().matrix()
-            jacobians[0] = ji
-            jacobians[1] = jj
-        return pj.translation() - pi.translation() - delta_enu_m
-    return error
-
-
 def post_adjustment_inliers(residuals_px: np.ndarray, *, factor: float, min_px: float,
                             max_rounds: int) -> np.ndarray:
     """The paper's 2.2.3 criterion: boolean mask (N,) of residual norms (N,) in pixels that stay.
@@ -550,6 +532,11 @@ class Smoother:
         noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(
             [cfg.gnss_increment_sigma_m, cfg.gnss_increment_sigma_m,
              cfg.gnss_increment_sigma_up_m]))
+        # The between factor's translation is in image i's frame (x, y ~ horizontal, z ~ down
+        # for a nadir camera); its rotation carries no information (sigma of 100 rad).
+        between_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(
+            [100.0, 100.0, 100.0, cfg.gnss_increment_sigma_m, cfg.gnss_increment_sigma_m,
+             cfg.gnss_increment_sigma_up_m]))
         for ci in free:
             for cj in (ci - 1, ci + 1):
                 if not 0 <= cj < len(self._cams):
@@ -560,8 +547,14 @@ class Smoother:
                 delta = b.prior.pose.position_enu_m - a.prior.pose.position_enu_m
                 if cj in free_set:
                     if cj == ci + 1:
-                        graph.add(gtsam.CustomFactor(noise, [X(ci), X(cj)],
-                                                     _increment_error(delta)))
+                        # A native factor, not a Python CustomFactor: GTSAM linearises in
+                        # parallel and Python callbacks made each LM iteration 5x slower.
+                        # The difference is expressed in image i's current frame, exact at
+                        # the linearisation point; rotations move < 1 deg while adjusting.
+                        ri, rj = a.pose.rotation(), b.pose.rotation()
+                        graph.add(gtsam.BetweenFactorPose3(
+                            X(ci), X(cj), gtsam.Pose3(ri.between(rj), ri.unrotate(delta)),
+                            between_noise))
                 elif self._cams[cj].aligned:
                     at = self._cams[cj].pose.translation()
                     graph.add(gtsam.GPSFactor(X(ci), at + delta if cj < ci else at - delta,
