@@ -295,6 +295,7 @@ class MatcherNode(Node):
         if self._log is not None:
             self._log.write(self._pubs['diagnostics'].topic_name, 'diagnostic_msgs/msg/'
                             'DiagnosticArray', data, self.get_clock().now().nanoseconds)
+            self._log.flush()  # a chunk per period: the inputs logged since then are safe too
 
     # ------------------------------------------------------------------------------------------
     # Shutdown

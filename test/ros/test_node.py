@@ -87,7 +87,7 @@ def test_replayed_bag_gives_offline_tie_points_counts_bad_input_and_survives_sig
 
         assert spin_until(lambda: diags, 60), (tmp_path / 'node.log').read_text()
         replay = _spawn('pv_thermal_matcher.cli.replay_bag',
-                        [str(bag.path), '--rate', '2', '--wait-for-subscribers', '10'],
+                        [str(bag.path), '--rate', '4', '--wait-for-subscribers', '10'],
                         DOMAIN_LIVE, tmp_path / 'replay.log')
         n = len(expected)
         assert spin_until(lambda: len(arrays) >= n, 90), (tmp_path / 'node.log').read_text()
