@@ -74,16 +74,37 @@ class FlightConfig:
         return self.strips * self.images_per_strip + (self.strips - 1) * self.turn_images
 
 
-def _gauss_markov(rng: np.random.Generator, n: int, dt_s: float, tau_s: float,
-                  sigma: float) -> np.ndarray:
-    """Stationary first-order Gauss-Markov sequence (n,) with std ``sigma``."""
+def gauss_markov(rng: np.random.Generator, n: int, dt_s: float, tau_s: float,
+                 sigma: float) -> np.ndarray:
+    """Stationary first-order Gauss-Markov sequence (n,) with std ``sigma`` (a slowly wandering
+    bias: x[i] = phi x[i-1] + w[i], phi = exp(-dt / tau)); vectorised in blocks."""
     phi = math.exp(-dt_s / tau_s)
-    out = np.empty(n)
-    out[0] = rng.normal(0.0, sigma)
     w = rng.normal(0.0, sigma * math.sqrt(1.0 - phi * phi), n)
-    for i in range(1, n):
-        out[i] = phi * out[i - 1] + w[i]
+    w[0] = rng.normal(0.0, sigma)
+    out = np.empty(n)
+    block = 256  # x[i0 + j] = phi^(j+1) x[i0 - 1] + sum_k phi^(j-k) w[i0 + k]
+    powers = phi ** np.arange(block)
+    lower = np.tril(phi ** np.maximum(np.arange(block)[:, None] - np.arange(block)[None, :], 0))
+    prev = 0.0
+    for i0 in range(0, n, block):
+        m = min(block, n - i0)
+        seg = lower[:m, :m] @ w[i0:i0 + m] + prev * phi * powers[:m]
+        out[i0:i0 + m] = seg
+        prev = seg[-1]
     return out
+
+
+def smooth_noise(rng: np.random.Generator, n: int, dt_s: float, tau_s: float,
+                 sigma: float) -> np.ndarray:
+    """Smooth zero-mean noise (n,) with std ``sigma`` and correlation time ~``tau_s``: white noise
+    through a Gaussian kernel. Unlike a first-order Gauss-Markov path it has no jerky
+    sample-to-sample steps, as a flying drone or a stabilised gimbal has none."""
+    width = max(tau_s / dt_s / 2.0, 0.5)
+    half = int(math.ceil(3 * width))
+    kernel = np.exp(-0.5 * (np.arange(-half, half + 1) / width) ** 2)
+    kernel /= math.sqrt(float(np.sum(kernel ** 2)))  # unit variance out of unit variance in
+    white = rng.standard_normal(n + 2 * half)
+    return sigma * np.convolve(white, kernel, mode='valid')[:n]
 
 
 class Trajectory:
@@ -102,14 +123,14 @@ class Trajectory:
         n = int(span / self._GRID_DT_S) + 3
         self.grid_s = np.arange(n) * self._GRID_DT_S - 10.0
         dt, c = self._GRID_DT_S, config
-        self.wander = np.stack([_gauss_markov(rng, n, dt, c.path_wander_tau_s, c.path_wander_m),
-                                _gauss_markov(rng, n, dt, c.path_wander_tau_s, c.path_wander_m),
-                                _gauss_markov(rng, n, dt, c.path_wander_tau_s,
-                                              c.altitude_wander_m)], axis=1)
+        self.wander = np.stack([smooth_noise(rng, n, dt, c.path_wander_tau_s, c.path_wander_m),
+                                smooth_noise(rng, n, dt, c.path_wander_tau_s, c.path_wander_m),
+                                smooth_noise(rng, n, dt, c.path_wander_tau_s,
+                                             c.altitude_wander_m)], axis=1)
         self.jitter_deg = np.stack([
-            _gauss_markov(rng, n, dt, c.jitter_tau_s, c.gimbal_jitter_deg),
-            _gauss_markov(rng, n, dt, c.jitter_tau_s, c.gimbal_jitter_deg),
-            _gauss_markov(rng, n, dt, c.jitter_tau_s, c.yaw_jitter_deg)], axis=1)
+            smooth_noise(rng, n, dt, c.jitter_tau_s, c.gimbal_jitter_deg),
+            smooth_noise(rng, n, dt, c.jitter_tau_s, c.gimbal_jitter_deg),
+            smooth_noise(rng, n, dt, c.jitter_tau_s, c.yaw_jitter_deg)], axis=1)
 
     def _interp(self, s: np.ndarray, values: np.ndarray) -> np.ndarray:
         return np.stack([np.interp(s, self.grid_s, values[:, k]) for k in range(values.shape[1])],
@@ -205,7 +226,15 @@ def plan_flight(config: FlightConfig, intrinsics: CameraIntrinsics, seed: int) -
     stamps = config.start_ns + np.round(np.arange(n) * interval_ns + jitter).astype(np.int64)
     stamps = np.maximum.accumulate(stamps)
     en_arr = np.array(en)
-    up = np.full(n, config.altitude_m)
-    traj = Trajectory(stamps, en_arr, up, np.array(yaw), config, rng)
+    # lead-in and lead-out knots: the drone is already at speed at the first image and still at
+    # speed after the last (no kink in the path there)
+    first_dir = fwd
+    last_dir = fwd if (config.strips - 1) % 2 == 0 else -fwd
+    knot_ns = np.concatenate([[stamps[0] - int(interval_ns)], stamps,
+                              [stamps[-1] + int(interval_ns)]])
+    knot_en = np.vstack([en_arr[0] - spacing * first_dir, en_arr, en_arr[-1] + spacing * last_dir])
+    knot_yaw = np.concatenate([[yaw[0]], yaw, [yaw[-1]]])
+    up = np.full(n + 2, config.altitude_m)
+    traj = Trajectory(knot_ns, knot_en, up, knot_yaw, config, rng)
     return FlightPlan(stamps, np.array(strip), np.array(yaw) % 360.0, traj, spacing, strip_spacing,
                       spacing / config.capture_interval_s)

@@ -33,7 +33,7 @@ from ..core.geometry import (
     quaternion_xyzw_from_matrix,
 )
 from ..core.types import Attitude, GnssFix, PosePrior
-from .flight import Trajectory, _gauss_markov
+from .flight import Trajectory, gauss_markov
 
 
 @dataclass(frozen=True)
@@ -114,7 +114,7 @@ def simulate_sensors(trajectory: Trajectory, image_stamps_ns: np.ndarray, enu: E
     g_true, _ = trajectory.poses_at(g_st)
     dt = 1.0 / config.gnss_rate_hz
     offset = rng.normal(0.0, config.gnss_offset_sigma_m)
-    wander = np.stack([_gauss_markov(rng, len(g_st), dt, config.gnss_wander_tau_s, s)
+    wander = np.stack([gauss_markov(rng, len(g_st), dt, config.gnss_wander_tau_s, s)
                        for s in config.gnss_wander_sigma_m], axis=1)
     noise = rng.normal(0.0, 1.0, (len(g_st), 3)) * np.asarray(config.gnss_noise_sigma_m)
     g_meas = g_true + offset + wander + noise
@@ -123,7 +123,7 @@ def simulate_sensors(trajectory: Trajectory, image_stamps_ns: np.ndarray, enu: E
     a_st = _stream_stamps(rng, t0, t1, config.attitude_rate_hz, config.clock_jitter_s)
     _, a_true = trajectory.poses_at(a_st)
     dt = 1.0 / config.attitude_rate_hz
-    bias = np.stack([_gauss_markov(rng, len(a_st), dt, config.attitude_bias_tau_s, s)
+    bias = np.stack([gauss_markov(rng, len(a_st), dt, config.attitude_bias_tau_s, s)
                      for s in config.attitude_bias_sigma_deg], axis=1)
     err = np.radians(bias + rng.normal(0.0, config.attitude_noise_sigma_deg, (len(a_st), 3)))
     a_meas = np.empty_like(a_true)
