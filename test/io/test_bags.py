@@ -145,3 +145,14 @@ def test_missing_topics_are_named(tmp_path, raw_bag):
         require_topics(path, [TOPIC_GNSS, '/thermal/attitude_dji', TOPIC_ATTITUDE, '/nope'])
     with pytest.raises(BagError, match='no such bag'):
         list(iter_bag(Path(tmp_path) / 'absent.mcap'))
+
+
+def test_committed_sample_bag_matches_its_truth():
+    from pv_thermal_matcher.io.exports import read_cameras_csv
+
+    root = Path(__file__).resolve().parents[2] / 'bags' / 'sample'
+    topics = require_topics(root / 'survey')
+    assert topics[TOPIC_IMAGE_COMPRESSED] == COMPRESSED_IMAGE
+    stamps = [header_stamp_ns(m.message)
+              for m in iter_bag(root / 'survey', topics=[TOPIC_IMAGE_COMPRESSED])]
+    assert stamps == [r.stamp_ns for r in read_cameras_csv(root / 'truth' / 'cameras.csv')]
