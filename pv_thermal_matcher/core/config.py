@@ -348,7 +348,9 @@ class SmootherConfig:
     gnss_increment_sigma_up_m: float = 0.3  # ... and up (white noise x sqrt 2 + wander step)
     gnss_increment_max_gap_s: float = 10.0  # fixes farther apart share less of their error
     attitude_sigma_min_deg: float = 0.2  # floor of the attitude prior sigma
-    landmark_prior_sigma_m: float = 30.0  # weak prior on each tie point: no rank-deficient 2-views
+    # Weak prior on each tie point: no rank-deficient two-view point. Thousands of them add up,
+    # so it must be very weak or they hold the block where it was (they once held it 2 m off).
+    landmark_prior_sigma_m: float = 1000.0
     min_triangulation_angle_deg: float = 1.5  # largest ray angle of a track to triangulate it
     max_triangulation_error_px: float = 4.0  # reprojection gate of a new tie point (aligned views)
     bootstrap_triangulation_error_px: float = 60.0  # the same when a view has only its prior pose
@@ -356,7 +358,8 @@ class SmootherConfig:
     resection_ransac_px: float = 4.0  # PnP RANSAC inlier threshold
     resection_max_offset_m: float = 15.0  # a resection farther than this from the prior is wrong
     resection_max_rotation_deg: float = 15.0  # ... or rotated more than this from it
-    window_images: int = 3  # newest images adjusted together with all their tie points
+    window_images: int = 3  # newest images adjusted together with their tie points
+    window_max_tie_points: int = 900  # tie points of a window at most (bounds the update time)
     window_max_iterations: int = 6  # LM iterations of a window
     global_max_iterations: int = 40  # LM iterations of the global refinement
     min_aligned_observations: int = 6  # tie observations for an image to count as aligned
@@ -375,7 +378,8 @@ class SmootherConfig:
             check_range(self, name, 0.0, low_open=True)
         check_range(self, 'gnss_sigma_scale', 0.1, 100.0)
         check_range(self, 'min_triangulation_angle_deg', 0.0, 45.0)
-        for name in ('min_resection_points', 'window_images', 'window_max_iterations',
+        for name in ('min_resection_points', 'window_images', 'window_max_tie_points',
+                     'window_max_iterations',
                      'global_max_iterations',
                      'min_aligned_observations', 'post_adjustment_max_rounds'):
             if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int):
@@ -383,6 +387,7 @@ class SmootherConfig:
                 raise ConfigError(msg)
         check_range(self, 'min_resection_points', 4, 10000)
         check_range(self, 'window_images', 1, 1000)
+        check_range(self, 'window_max_tie_points', 10, 1000000)
         check_range(self, 'window_max_iterations', 1, 1000)
         check_range(self, 'global_max_iterations', 0, 10000)
         check_range(self, 'min_aligned_observations', 1, 10000)

@@ -429,14 +429,26 @@ class Smoother:
     # Adjustments
 
     def _window(self, new: int, up: SmootherUpdate, *, wide: bool) -> None:
-        """Adjust the newest images with all their tie points; every older image observing those
+        """Adjust the newest images with their tie points; every older image observing those
         tie points is a fixed camera, so the window is a conditional estimate given the past
-        (no double counting, no free image missing most of its observations)."""
+        (no double counting, no free image missing most of its observations).
+
+        The cost is bounded by ``window_max_tie_points``: each free image contributes its
+        best-observed tie points up to an equal share (an image needs tens of well-spread tie
+        points for its pose, not thousands). The others keep their position until a later
+        window or the global refinement adjusts them."""
+        cfg = self.config
         n = len(self._cams)
-        free = list(range(max(0, n - self.config.window_images), n))
-        tids = sorted({tid for ci in free for tid in self._cams[ci].tracks
-                       if self._tracks[tid].point is not None})
-        self._solve(free, tids, up, wide=wide, max_iterations=self.config.window_max_iterations,
+        free = list(range(max(0, n - cfg.window_images), n))
+        share = max(1, cfg.window_max_tie_points // len(free))
+        chosen: set[int] = set()
+        for ci in reversed(free):
+            mine = [tid for tid in self._cams[ci].tracks if self._tracks[tid].point is not None]
+            if len(mine) > share:
+                mine.sort(key=lambda tid: (-sum(self._tracks[tid].active), tid))
+                mine = mine[:share]
+            chosen.update(mine)
+        self._solve(free, sorted(chosen), up, wide=wide, max_iterations=cfg.window_max_iterations,
                     resolve=False)
 
     def refine(self) -> SmootherUpdate:
