@@ -18,9 +18,13 @@ the REP-103 optical frame, so ``enu_from_optical`` is ``R_cam_from_world^T`` in 
 
 from __future__ import annotations
 
+import argparse
+import json
 import math
+import shutil
+import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,7 +32,9 @@ import cv2
 import numpy as np
 import pycolmap
 
-from pv_thermal_matcher.core.geometry import CameraIntrinsics, CameraPose
+from pv_thermal_matcher.core.errors import PvThermalError
+from pv_thermal_matcher.core.geometry import CameraIntrinsics, CameraPose, EnuFrame
+from pv_thermal_matcher.core.sync import FrameAssembler
 from pv_thermal_matcher.core.types import CameraEstimate, Frame, Observation
 
 #: COLMAP's pixel origin minus OpenCV's: COLMAP pixel = OpenCV pixel + 0.5.
@@ -172,19 +178,19 @@ def _mapper_options(config: ColmapPeerConfig) -> pycolmap.IncrementalPipelineOpt
     return options
 
 
-def _align(rec: pycolmap.Reconstruction, id_to_stamp: dict[int, int], priors: dict,
-           ransac_max_error_m: float) -> float:
-    """Move the model onto the GNSS positions by a robust similarity; returns its scale."""
-    reg = [i for i in rec.reg_image_ids()]
-    src = np.array([rec.image(i).projection_center() for i in reg])
-    tgt = np.array([priors[id_to_stamp[i]][0].position_enu_m for i in reg])
+def _align(rec: pycolmap.Reconstruction, id_to_stamp: dict[int, int], priors: dict) -> float:
+    """Move the model onto the GNSS positions by the least-squares similarity; returns its scale.
+
+    Least squares over every registered image (not RANSAC): a folded block then lands with its
+    error spread over all images instead of a consistent part fitted and the rest far off, which
+    is the kinder choice for the peer's absolute errors.
+    """
+    reg = list(rec.reg_image_ids())
     if len(reg) < 3:
         return float('nan')
-    ransac = pycolmap.RANSACOptions()
-    ransac.max_error = ransac_max_error_m
-    # The robust estimate returns a dict (tgt_from_src, inliers); the plain one a Sim3d.
-    robust = pycolmap.estimate_sim3d_robust(src, tgt, ransac)
-    sim = robust['tgt_from_src'] if robust else pycolmap.estimate_sim3d(src, tgt)
+    src = np.array([rec.image(i).projection_center() for i in reg])
+    tgt = np.array([priors[id_to_stamp[i]][0].position_enu_m for i in reg])
+    sim = pycolmap.estimate_sim3d(src, tgt)
     if sim is None:
         return float('nan')
     rec.transform(sim)
@@ -227,8 +233,7 @@ def _map_and_collect(database: Path, image_dir: Path, work_dir: Path, ids: dict[
     reproj, scale = float('nan'), float('nan')
     if models:
         rec = max(models.values(), key=lambda r: r.num_reg_images())
-        sigma = np.median([np.max(p[1]) for p in priors.values()])
-        scale = _align(rec, id_to_stamp, priors, ransac_max_error_m=3.0 * max(sigma, 0.5))
+        scale = _align(rec, id_to_stamp, priors)
         if math.isfinite(scale):
             cameras, tracks = _harvest(rec, id_to_stamp, priors)
             reproj = float(rec.compute_mean_reprojection_error())
@@ -326,3 +331,146 @@ def run_colmap_on_tracks(frames: Iterable[Frame], tracks: dict[int, list[Observa
     pycolmap.geometric_verification(database, two_view_geometry_options=verification)
     timings['matching'] = time.perf_counter() - t0
     return _map_and_collect(database, image_dir, work_dir, ids, priors, config, timings)
+
+
+# ----------------------------------------------------------------------------------------------
+# Bag in, export contract out
+
+
+def frames_from_bag(bag: str | Path, assembler: FrameAssembler) -> Iterator[Frame]:
+    """The bag's images with their GNSS/attitude priors, assembled as the pipeline does.
+
+    Messages that fail to decode are counted in ``assembler`` and skipped; the ENU origin is
+    ``assembler.origin`` (the first fix) once the first frame has come out.
+    """
+    from pv_thermal_matcher.io import decode
+    from pv_thermal_matcher.io.bags import (
+        TOPIC_ATTITUDE,
+        TOPIC_CAMERA_INFO,
+        TOPIC_GNSS,
+        TOPIC_IMAGE,
+        TOPIC_IMAGE_COMPRESSED,
+        iter_bag,
+        require_topics,
+    )
+
+    require_topics(bag)
+    for m in iter_bag(bag):
+        try:
+            if m.topic == TOPIC_GNSS:
+                out = assembler.add_fix(decode.gnss_fix_from_msg(m.message))
+            elif m.topic == TOPIC_ATTITUDE:
+                out = assembler.add_attitude(decode.attitude_from_quaternion_msg(m.message))
+            elif m.topic == TOPIC_CAMERA_INFO:
+                out = assembler.set_intrinsics(decode.intrinsics_from_camera_info_msg(m.message))
+            elif m.topic in (TOPIC_IMAGE, TOPIC_IMAGE_COMPRESSED):
+                convert = (decode.image_from_msg if m.topic == TOPIC_IMAGE
+                           else decode.image_from_compressed_msg)
+                image, encoding = convert(m.message)
+                out = assembler.add_image(decode.header_stamp_ns(m.message), image, encoding)
+            else:
+                continue
+        except PvThermalError as exc:
+            assembler.count_drop(m.log_time_ns, 'decode_failed', str(exc))
+            continue
+        yield from out
+    yield from assembler.flush()
+
+
+class _PriorRecorder:
+    """Passes frames through, keeping each one's prior (for priors.csv and the adjustments)."""
+
+    def __init__(self, frames: Iterable[Frame]) -> None:
+        self._frames = frames
+        self.priors: dict[int, CameraPose] = {}
+
+    def __iter__(self) -> Iterator[Frame]:
+        for frame in self._frames:
+            self.priors[frame.stamp_ns] = frame.prior.pose
+            yield frame
+
+
+def rms_adjustment_vs_gnss_m(cameras: Sequence[CameraEstimate],
+                             priors: dict[int, CameraPose]) -> list[float] | None:
+    """RMS of adjusted minus GNSS positions per ENU axis (m): the paper's Table 2 metric."""
+    delta = np.array([c.pose.position_enu_m - priors[c.stamp_ns].position_enu_m
+                      for c in cameras if c.stamp_ns in priors]).reshape(-1, 3)
+    return [float(v) for v in np.sqrt(np.mean(delta ** 2, axis=0))] if len(delta) else None
+
+
+def export_run(run: ColmapRun, out_dir: Path, enu: EnuFrame, priors: dict[int, CameraPose],
+               wall_s: float, method: str = 'colmap') -> dict[str, object]:
+    """cameras.csv, tie_points.csv, priors.csv and summary.json of a run; returns the summary."""
+    from pv_thermal_matcher.io import exports
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    exports.write_cameras_csv(out_dir / 'cameras.csv', exports.camera_rows(
+        [c.stamp_ns for c in run.cameras], [c.pose for c in run.cameras], enu))
+    exports.write_tie_points_csv(out_dir / 'tie_points.csv', (
+        exports.TieRow(track_id, o.stamp_ns, o.u_px, o.v_px)
+        for track_id, track in enumerate(run.tracks) for o in track))
+    stamps = sorted(priors)
+    exports.write_cameras_csv(out_dir / 'priors.csv',
+                              exports.camera_rows(stamps, [priors[s] for s in stamps], enu))
+    summary: dict[str, object] = {
+        'method': method, 'images': run.images_total, 'images_aligned': len(run.cameras),
+        'tie_points_total': run.total_tracks, 'tie_points_used': len(run.tracks),
+        'observations_total': run.total_observations,
+        'observations_used': run.used_observations, 'models': run.models,
+        'mean_reprojection_error_px': run.mean_reprojection_error_px,
+        'similarity_scale': run.similarity_scale,
+        'rms_adjustment_vs_gnss_m': rms_adjustment_vs_gnss_m(run.cameras, priors),
+        'seconds_per_image': wall_s / max(run.images_total, 1),
+        'timings_s': run.timings_s,
+    }
+    (out_dir / 'summary.json').write_text(json.dumps(summary, indent=2) + '\n')
+    return summary
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog='colmap_peer', description='COLMAP (pycolmap) on a survey bag, exported through '
+        'the cameras.csv / tie_points.csv contract.')
+    parser.add_argument('bag', type=Path, help='survey bag (rosbag2 folder or .mcap)')
+    parser.add_argument('-o', '--output', type=Path, required=True, help='run folder')
+    parser.add_argument('--tie-points', type=Path, default=None, metavar='CSV',
+                        help='map these tie points (tie_points.csv) instead of COLMAP\'s own SIFT')
+    parser.add_argument('--max-runtime-s', type=int, default=-1,
+                        help='mapper time budget in seconds (default: none)')
+    parser.add_argument('--threads', type=int, default=1, help='COLMAP threads (default 1)')
+    parser.add_argument('--keep-images', action='store_true',
+                        help='keep the PNGs COLMAP read (work/images)')
+    ns = parser.parse_args(argv)
+    from pv_thermal_matcher.io import exports
+
+    config = ColmapPeerConfig(max_runtime_s=ns.max_runtime_s, num_threads=ns.threads)
+    t0 = time.perf_counter()
+    assembler = FrameAssembler()
+    frames = _PriorRecorder(frames_from_bag(ns.bag, assembler))
+    work = ns.output / 'work'
+    try:
+        if ns.tie_points is None:
+            run = run_colmap(frames, work, config)
+        else:
+            tracks: dict[int, list[Observation]] = {}
+            for row in exports.read_tie_points_csv(ns.tie_points):
+                tracks.setdefault(row.track_id, []).append(
+                    Observation(row.stamp_ns, row.u_px, row.v_px))
+            run = run_colmap_on_tracks(frames, tracks, work, config)
+    except PvThermalError as exc:
+        print(f'colmap_peer: {exc}', file=sys.stderr)
+        return 2
+    if assembler.origin is None:
+        print(f'colmap_peer: {ns.bag}: no GNSS fix, no frame', file=sys.stderr)
+        return 2
+    summary = export_run(run, ns.output, assembler.origin, frames.priors,
+                         time.perf_counter() - t0,
+                         'colmap' if ns.tie_points is None else 'colmap_on_tracks')
+    if not ns.keep_images:
+        shutil.rmtree(work / 'images', ignore_errors=True)
+    print(json.dumps({k: v for k, v in summary.items() if k != 'timings_s'}))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
