@@ -8,7 +8,8 @@ the native unit (deg C for 32FC1).
 
 Utility-scale rows leave many blocks only partly covered by panels; with the block rule alone such
 a block goes to the point side and its panel edges are lost to the line matcher. Each block's
-panel-pixel fraction is therefore measured too, and mixed blocks feed both extractors.
+panel-pixel fraction is therefore measured too: partly covered background blocks feed the line
+extractor as well, and PV blocks up to a panel fraction feed the point extractor as well.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ class BlockMap:
 
     ``pv`` (rows, cols) bool: the paper's rule on block means. ``pv_fraction`` (rows, cols)
     float64: share of panel pixels per block. ``line_mask`` / ``point_mask`` (H, W) uint8, 255
-    where the line / point extractor works (PV and mixed blocks / background and mixed blocks).
+    where the line / point extractor works (PV and partly covered blocks / background and
+    partly covered blocks).
     """
 
     block_size_px: int
@@ -46,16 +48,10 @@ class BlockMap:
         return int(self.pv.size - self.pv.sum())
 
     @property
-    def mixed_blocks(self) -> int:
-        return int(((self.line_mask_blocks()) & (self.point_mask_blocks())).sum())
-
-    def line_mask_blocks(self) -> np.ndarray:
+    def partly_covered_blocks(self) -> int:
+        """Background blocks that still feed the line extractor (panel edges inside)."""
         b = self.block_size_px
-        return self.line_mask[::b, ::b] > 0
-
-    def point_mask_blocks(self) -> np.ndarray:
-        b = self.block_size_px
-        return self.point_mask[::b, ::b] > 0
+        return int(((self.line_mask[::b, ::b] > 0) & ~self.pv).sum())
 
 
 def check_image(image: np.ndarray, encoding: str) -> None:
@@ -137,7 +133,6 @@ def classify_blocks(image: np.ndarray, encoding: str, gray: np.ndarray | None = 
     fraction = np.zeros((rows, cols))
     line_mask = np.zeros((h, w), np.uint8)
     point_mask = np.zeros((h, w), np.uint8)
-    lo_f = config.mixed_fraction_min
     for r in range(rows):
         for c in range(cols):
             sl = (slice(r * b, min(h, (r + 1) * b)), slice(c * b, min(w, (c + 1) * b)))
@@ -147,10 +142,13 @@ def classify_blocks(image: np.ndarray, encoding: str, gray: np.ndarray | None = 
                 pv[r, c] = float(image[sl + (ch,)].mean()) <= config.blue_threshold
             else:
                 pv[r, c] = fraction[r, c] >= 0.5
-            mixed = lo_f <= fraction[r, c] <= 1.0 - lo_f
-            if pv[r, c] or mixed:
+            if pv[r, c] or fraction[r, c] >= config.mixed_fraction_min:
                 line_mask[sl] = 255
-            if not pv[r, c] or mixed:
+            if not pv[r, c] or fraction[r, c] <= config.pv_point_fraction_max:
                 point_mask[sl] = 255
+    r = config.point_panel_clearance_px
+    if r > 0 and panel.any():
+        near_panel = cv2.dilate(panel.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
+        point_mask[near_panel > 0] = 0
     return BlockMap(block_size_px=b, pv=pv, pv_fraction=fraction, line_mask=line_mask,
                     point_mask=point_mask)

@@ -53,10 +53,15 @@ class BlockConfig:
     # mono_threshold in the image's native unit (DN, or deg C for 32FC1): warmer -> PV.
     mono_rule: str = 'otsu'
     mono_threshold: float = 45.0  # native units, only for mono_rule='fixed' (e.g. deg C)
-    # Partly covered blocks (utility rows): a block whose panel-pixel fraction lies between
-    # mixed_fraction_min and 1 - mixed_fraction_min feeds BOTH the line and the point extractor,
-    # so panel edges in mostly-ground blocks are not lost to the point side.
+    # Partly covered blocks (utility rows): a background block with at least this panel-pixel
+    # fraction feeds the line extractor too, so panel edges in mostly-ground blocks are not lost.
     mixed_fraction_min: float = 0.08
+    # A PV block with at most this panel fraction also feeds the point extractor (0: the
+    # paper's split, no points on PV blocks: SIFT on cell and module texture repeats).
+    pv_point_fraction_max: float = 0.0
+    # Points keep this distance from panel pixels: a SIFT blob on a panel border mixes the
+    # raised panel with the ground behind it and moves with parallax (not a 3D point).
+    point_panel_clearance_px: int = 10
     # Image normalisation to 8 bit for the detectors: percentiles clipped for mono16 / 32FC1.
     normalise_low_percent: float = 1.0
     normalise_high_percent: float = 99.0
@@ -67,6 +72,8 @@ class BlockConfig:
         check_choice(self, 'mono_rule', ('otsu', 'fixed'))
         check_range(self, 'mono_threshold')
         check_range(self, 'mixed_fraction_min', 0.0, 0.5)
+        check_range(self, 'pv_point_fraction_max', 0.0, 1.0)
+        check_range(self, 'point_panel_clearance_px', 0, 200)
         check_range(self, 'normalise_low_percent', 0.0, 50.0)
         check_range(self, 'normalise_high_percent', 50.0, 100.0)
 
@@ -138,9 +145,13 @@ class PointConfig:
     # OpenCV's SIFT always doubles the image first; 0.5 runs it at half size, which is the
     # same as COLMAP's first_octave=0 and about 4x faster (platform.md timings).
     scale: float = 1.0
+    # Large SIFT blobs localise poorly on soft thermal texture; above this size (diameter, px
+    # of the full image) keypoints are dropped. 0 keeps all.
+    max_size_px: float = 0.0
 
     def __post_init__(self) -> None:
         check_range(self, 'max_points', 0, 100000)
+        check_range(self, 'max_size_px', 0.0, 1000.0)
         check_range(self, 'contrast_threshold', 0.0, 1.0)
         check_range(self, 'edge_threshold', 1.0)
         check_range(self, 'scale', 0.1, 2.0)
@@ -185,6 +196,10 @@ class MatchConfig:
     # per image pair.
     relative_position_sigma_m: float = 0.5
     relative_attitude_sigma_deg: float = 1.0
+    # Points are matched again through the pose refined from the pair's line ties (panel
+    # corners), on the ground plane, with this tighter gate, when at least this many ties agree.
+    refined_point_gate_px: float = 4.0
+    min_line_ties_for_points: int = 12
 
     def __post_init__(self) -> None:
         check_range(self, 'search_radius_min_px', 0.0)
@@ -200,6 +215,8 @@ class MatchConfig:
         check_range(self, 'feature_height_m', -50.0, 50.0)
         check_range(self, 'relative_position_sigma_m', 0.0, 100.0, low_open=True)
         check_range(self, 'relative_attitude_sigma_deg', 0.0, 30.0, low_open=True)
+        check_range(self, 'refined_point_gate_px', 0.5, 100.0)
+        check_range(self, 'min_line_ties_for_points', 6, 100000)
 
 
 @dataclass(frozen=True)
@@ -347,6 +364,11 @@ class SmootherConfig:
     gnss_increment_sigma_m: float = 0.15  # difference of consecutive fixes, east/north
     gnss_increment_sigma_up_m: float = 0.3  # ... and up (white noise x sqrt 2 + wander step)
     gnss_increment_max_gap_s: float = 10.0  # fixes farther apart share less of their error
+    # Attitude errors are correlated too (a bias of ~1 deg over minutes): at the prior's own
+    # sigma, hundreds of images would pin the block's orientation to that bias (measured: 0.4 m
+    # absolute error at the ends of a 118-image block, worse than the GNSS); tie points and the
+    # GNSS track orient the block, the attitude only starts and regularises it.
+    attitude_sigma_scale: float = 5.0
     attitude_sigma_min_deg: float = 0.2  # floor of the attitude prior sigma
     # Weak prior on each tie point: no rank-deficient two-view point. Thousands of them add up,
     # so it must be very weak or they hold the block where it was (they once held it 2 m off).
@@ -377,6 +399,7 @@ class SmootherConfig:
                      'resection_max_rotation_deg', 'post_adjustment_min_px'):
             check_range(self, name, 0.0, low_open=True)
         check_range(self, 'gnss_sigma_scale', 0.1, 100.0)
+        check_range(self, 'attitude_sigma_scale', 0.1, 1000.0)
         check_range(self, 'min_triangulation_angle_deg', 0.0, 45.0)
         for name in ('min_resection_points', 'window_images', 'window_max_tie_points',
                      'window_max_iterations',

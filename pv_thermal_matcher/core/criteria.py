@@ -139,16 +139,23 @@ def refine_pose(pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: CameraIntr
     r_cw, t_cw = _rt(pose_b)
     rvec, _ = cv2.Rodrigues(r_cw)
     tvec = t_cw.reshape(3, 1).copy()
-    found, rvec, tvec = cv2.solvePnP(x[ok], uv_b[ok].astype(np.float64), k, None, rvec, tvec,
-                                     useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
-    if not found:
+    # Pass 1, robust: the plane cut is wrong by the features' height (metres of parallax), and
+    # repetition outliers are still in, so a loose RANSAC threshold.
+    found, rvec, tvec, inliers = cv2.solvePnPRansac(
+        x[ok], uv_b[ok].astype(np.float64), k, None, rvec, tvec, useExtrinsicGuess=True,
+        iterationsCount=200, reprojectionError=8.0, confidence=0.999,
+        flags=cv2.SOLVEPNP_ITERATIVE)
+    if not found or inliers is None or len(inliers) < 6:
         return pose_b
     refined = _pose(rvec, tvec)
-    # Second pass on intersected points: removes the plane assumption's height error.
-    x2 = triangulate(pose_a, refined, intrinsics_a, intrinsics_b, uv_a, uv_b)
-    ok2 = np.isfinite(x2).all(axis=1)
-    if ok2.sum() >= 6:
-        found, rvec2, tvec2 = cv2.solvePnP(x2[ok2], uv_b[ok2].astype(np.float64), k, None,
+    # Pass 2 on intersected inliers: removes the plane assumption's height error.
+    idx = np.nonzero(ok)[0][inliers.ravel()]
+    x2 = triangulate(pose_a, refined, intrinsics_a, intrinsics_b, uv_a[idx], uv_b[idx])
+    err = reprojection_errors(pose_a, refined, intrinsics_a, intrinsics_b, uv_a[idx], uv_b[idx],
+                              x2)
+    good = np.isfinite(x2).all(axis=1) & (err <= 2.0 * max(1.0, float(np.median(err))))
+    if good.sum() >= 6:
+        found, rvec2, tvec2 = cv2.solvePnP(x2[good], uv_b[idx][good].astype(np.float64), k, None,
                                            rvec.copy(), tvec.copy(), useExtrinsicGuess=True,
                                            flags=cv2.SOLVEPNP_ITERATIVE)
         if found:
@@ -177,14 +184,34 @@ def triangulate(pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: CameraIntr
 def reprojection_errors(pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: CameraIntrinsics,
                         intrinsics_b: CameraIntrinsics, uv_a: np.ndarray, uv_b: np.ndarray,
                         points_enu_m: np.ndarray) -> np.ndarray:
-    """Larger of the two images' reprojection errors (K,) in px; inf where undefined."""
+    """Sum of the two images' reprojection errors (K,) in px; inf where undefined.
+
+    The linear intersection splits a mismatch across the epipolar line between both images, so
+    either image alone shows about half of it; the sum is the whole inconsistency.
+    """
     if len(uv_a) == 0:
         return np.zeros(0)
     pa, _ = pose_a.project(points_enu_m, intrinsics_a)
     pb, _ = pose_b.project(points_enu_m, intrinsics_b)
-    e = np.maximum(np.linalg.norm(pa - uv_a, axis=1), np.linalg.norm(pb - uv_b, axis=1))
+    e = np.linalg.norm(pa - uv_a, axis=1) + np.linalg.norm(pb - uv_b, axis=1)
     e[~np.isfinite(e)] = np.inf
     return e
+
+
+def reprojection_check(pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: CameraIntrinsics,
+                       intrinsics_b: CameraIntrinsics, uv_a: np.ndarray, uv_b: np.ndarray, *,
+                       error_max_px: float, ground_height_m: float, below_m: float,
+                       above_m: float) -> np.ndarray:
+    """Keep mask (K,): forward intersection with the given (refined) poses reprojects within
+    ``error_max_px`` (sum over both images) and lands in the height band around the ground."""
+    if len(uv_a) == 0:
+        return np.zeros(0, bool)
+    x = triangulate(pose_a, pose_b, intrinsics_a, intrinsics_b, uv_a, uv_b)
+    err = reprojection_errors(pose_a, pose_b, intrinsics_a, intrinsics_b, uv_a, uv_b, x)
+    h = x[:, 2] - ground_height_m
+    with np.errstate(invalid='ignore'):
+        band = (h >= -below_m) & (h <= above_m)
+    return (err <= error_max_px) & band
 
 
 def reprojection_ok(pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: CameraIntrinsics,
@@ -195,9 +222,6 @@ def reprojection_ok(pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: Camera
     if len(uv_a) == 0:
         return np.zeros(0, bool), pose_b
     refined = refine_pose(pose_a, pose_b, intrinsics_a, intrinsics_b, uv_a, uv_b, heights_m)
-    x = triangulate(pose_a, refined, intrinsics_a, intrinsics_b, uv_a, uv_b)
-    err = reprojection_errors(pose_a, refined, intrinsics_a, intrinsics_b, uv_a, uv_b, x)
-    h = x[:, 2] - ground_height_m
-    with np.errstate(invalid='ignore'):
-        band = (h >= -below_m) & (h <= above_m)
-    return (err <= error_max_px) & band, refined
+    return reprojection_check(pose_a, refined, intrinsics_a, intrinsics_b, uv_a, uv_b,
+                              error_max_px=error_max_px, ground_height_m=ground_height_m,
+                              below_m=below_m, above_m=above_m), refined

@@ -13,9 +13,10 @@ modes see the same pairs).
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import OrderedDict
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import cv2
@@ -26,7 +27,7 @@ from .blocks import classify_blocks, feature_image
 from .config import FrontendConfig
 from .geometry import CameraIntrinsics, CameraPose, apply_homography
 from .lines import LineFeatures, detect_lines
-from .matching import PairMatches, match_pair, prior_sigma_px
+from .matching import PairMatches, match_pair, match_points, predicted_mapping, prior_sigma_px
 from .neighbours import StripTracker, predicted_footprint, select_neighbours
 from .points import PointFeatures, detect_points
 from .tracks import TrackBook, TrackObservation
@@ -69,18 +70,21 @@ class _Ties:
     kinds: list
 
 
-def _ms(t0: float) -> float:
-    return (time.perf_counter() - t0) * 1e3
-
-
 class Frontend:
     """Stateful matcher over a sliding window of images (not thread-safe: one caller)."""
 
-    def __init__(self, config: FrontendConfig = FrontendConfig()) -> None:
+    def __init__(self, config: FrontendConfig = FrontendConfig(), *,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        """``clock`` times the stages (seconds); benchmarks pass ``time.thread_time`` to measure
+        single-core CPU time on a shared machine."""
         self._config = config
+        self._clock = clock
         self._window: OrderedDict[int, _Stored] = OrderedDict()
         self._tracks = TrackBook()
         self._strips = StripTracker(config.neighbours, config.criteria)
+
+    def _ms(self, t0: float) -> float:
+        return (self._clock() - t0) * 1e3
 
     @property
     def config(self) -> FrontendConfig:
@@ -105,7 +109,7 @@ class Frontend:
         they give no observations, counted stats and ``stats.error`` set when a stage failed.
         """
         stats = FrameStats(stamp_ns=int(frame.stamp_ns))
-        t_start = time.perf_counter()
+        t_start = self._clock()
         try:
             observations = self._process(frame, stats, float(ground_height_m),
                                          refined_poses or {})
@@ -113,7 +117,7 @@ class Frontend:
             stats.error = f'{type(exc).__name__}: {exc}'
             observations = []
         stats.tie_observations = sum(1 for o in observations if o.stamp_ns == stats.stamp_ns)
-        stats.time_total_ms = _ms(t_start)
+        stats.time_total_ms = self._ms(t_start)
         return FrontendOutput(stats.stamp_ns, stats, tuple(observations))
 
     # ------------------------------------------------------------------------------------------
@@ -121,24 +125,24 @@ class Frontend:
     def _extract(self, frame: Frame, stats: FrameStats) -> tuple[np.ndarray, PointFeatures,
                                                                  LineFeatures]:
         cfg = self._config
-        t0 = time.perf_counter()
+        t0 = self._clock()
         gray = feature_image(frame.image, frame.encoding, cfg.blocks)
         if cfg.mode == 'sift_baseline':
-            stats.time_blocks_ms = _ms(t0)
-            t0 = time.perf_counter()
+            stats.time_blocks_ms = self._ms(t0)
+            t0 = self._clock()
             points = detect_points(gray, None, cfg.points)
-            stats.time_points_ms = _ms(t0)
+            stats.time_points_ms = self._ms(t0)
             stats.points_detected = len(points)
             return gray, points, LineFeatures.empty()
         blocks = classify_blocks(frame.image, frame.encoding, gray, cfg.blocks)
         stats.pv_blocks, stats.background_blocks = blocks.pv_blocks, blocks.background_blocks
-        stats.time_blocks_ms = _ms(t0)
-        t0 = time.perf_counter()
+        stats.time_blocks_ms = self._ms(t0)
+        t0 = self._clock()
         lines = detect_lines(gray, blocks.line_mask, cfg.lines)
-        stats.time_lines_ms = _ms(t0)
-        t0 = time.perf_counter()
+        stats.time_lines_ms = self._ms(t0)
+        t0 = self._clock()
         points = detect_points(gray, blocks.point_mask, cfg.points)
-        stats.time_points_ms = _ms(t0)
+        stats.time_points_ms = self._ms(t0)
         stats.lines_detected, stats.points_detected = len(lines), len(points)
         return gray, points, lines
 
@@ -185,7 +189,7 @@ class Frontend:
               ground_height_m: float, stats: FrameStats,
               nstats: NeighbourStats) -> _Ties:
         cfg, cc = self._config, self._config.criteria
-        t0 = time.perf_counter()
+        t0 = self._clock()
         mc = cfg.matching
         sigma = prior_sigma_px(pose_a, pose_b, new.intrinsics, ground_height_m,
                                mc.relative_position_sigma_m, mc.relative_attitude_sigma_deg)
@@ -193,28 +197,49 @@ class Frontend:
                        pose_a=pose_a, pose_b=pose_b, intrinsics_a=old.intrinsics,
                        intrinsics_b=new.intrinsics, ground_height_m=ground_height_m,
                        sigma_px=sigma, config=cfg.matching)
-        stats.time_matching_ms += _ms(t0)
-        t0 = time.perf_counter()
+        stats.time_matching_ms += self._ms(t0)
+        t0 = self._clock()
         nstats.candidate_line_matches = len(m.lines)
         nstats.candidate_point_matches = len(m.points)
         stats.candidate_matches += len(m.lines) + len(m.points)
         lp = self._line_criteria(old, new, m, stats)
-        pp = self._point_criteria(old, new, m, stats)
         li, end, uva_l, uvb_l = crit.endpoint_ties(
             old.lines, new.lines, lp, m.h_ab, old.intrinsics, new.intrinsics,
-            cfg.matching.endpoint_tolerance_px, cfg.matching.border_margin_px)
-        uv_a = np.vstack([uva_l, old.points.uv_px[pp[:, 0]]])
-        uv_b = np.vstack([uvb_l, new.points.uv_px[pp[:, 1]]])
-        line_height = ground_height_m + cfg.matching.feature_height_m
-        heights = np.concatenate([np.full(len(li), line_height),
-                                  np.full(len(pp), ground_height_m)])
-        keep = np.ones(len(uv_a), bool)
-        if cc.use_reprojection and len(uv_a):
-            keep, _ = crit.reprojection_ok(
-                pose_a, pose_b, old.intrinsics, new.intrinsics, uv_a, uv_b, heights,
-                error_max_px=cc.reprojection_error_max_px, ground_height_m=ground_height_m,
-                below_m=cc.height_below_ground_max_m, above_m=cc.height_above_ground_max_m)
-            stats.rejected_reprojection += int((~keep).sum())
+            mc.endpoint_tolerance_px, mc.border_margin_px)
+        line_height = ground_height_m + mc.feature_height_m
+        keep_l = np.ones(len(li), bool)
+        pose_ref = None
+        if cc.use_reprojection and len(li):
+            keep_l, pose_ref = crit.reprojection_ok(
+                pose_a, pose_b, old.intrinsics, new.intrinsics, uva_l, uvb_l,
+                np.full(len(li), line_height), **self._band(ground_height_m))
+            stats.rejected_reprojection += int((~keep_l).sum())
+        h_points = m.h_ab_points
+        if pose_ref is not None and keep_l.sum() >= mc.min_line_ties_for_points:
+            # Height-aware point prediction: the pose refined from the panel corners, cut at
+            # the ground (points live on the ground, lines on the panels).
+            h_ground = predicted_mapping(pose_a, pose_ref, old.intrinsics, new.intrinsics,
+                                         ground_height_m)
+            if h_ground is not None:
+                h_points = h_ground
+                m = dataclasses.replace(m, points=match_points(
+                    old.points, new.points, h_ground, mc.refined_point_gate_px, mc))
+        pp = self._point_criteria(old, new, m.points, h_points, stats)
+        uva_p, uvb_p = old.points.uv_px[pp[:, 0]], new.points.uv_px[pp[:, 1]]
+        keep_p = np.ones(len(pp), bool)
+        if cc.use_reprojection and len(pp):
+            if pose_ref is not None and keep_l.sum() >= mc.min_line_ties_for_points:
+                keep_p = crit.reprojection_check(pose_a, pose_ref, old.intrinsics,
+                                                 new.intrinsics, uva_p, uvb_p,
+                                                 **self._band(ground_height_m))
+            else:
+                keep_p, _ = crit.reprojection_ok(
+                    pose_a, pose_b, old.intrinsics, new.intrinsics, uva_p, uvb_p,
+                    np.full(len(pp), ground_height_m), **self._band(ground_height_m))
+            stats.rejected_reprojection += int((~keep_p).sum())
+        uv_a = np.vstack([uva_l, uva_p])
+        uv_b = np.vstack([uvb_l, uvb_p])
+        keep = np.concatenate([keep_l, keep_p])
         keys_a = [('l', int(lp[i, 0]), int(e)) for i, e in zip(li, end)] + \
             [('p', int(i)) for i in pp[:, 0]]
         keys_b = [('l', int(lp[i, 1]), int(e)) for i, e in zip(li, end)] + \
@@ -224,7 +249,7 @@ class Frontend:
         idx = np.nonzero(keep)[0]
         nstats.accepted_line_matches = int(len(np.unique(li[keep[:len(li)]])))
         nstats.accepted_point_matches = int(keep[len(li):].sum())
-        stats.time_criteria_ms += _ms(t0)
+        stats.time_criteria_ms += self._ms(t0)
         return _Ties([keys_a[i] for i in idx], [keys_b[i] for i in idx], uv_a[idx], uv_b[idx],
                      [kinds[i] for i in idx])
 
@@ -258,13 +283,17 @@ class Frontend:
             pairs = pairs[ok]
         return pairs
 
-    def _point_criteria(self, old: _Stored, new: _Stored, m: PairMatches,
+    def _band(self, ground_height_m: float) -> dict:
+        cc = self._config.criteria
+        return {'error_max_px': cc.reprojection_error_max_px, 'ground_height_m': ground_height_m,
+                'below_m': cc.height_below_ground_max_m, 'above_m': cc.height_above_ground_max_m}
+
+    def _point_criteria(self, old: _Stored, new: _Stored, pairs: np.ndarray, h_ab: np.ndarray,
                         stats: FrameStats) -> np.ndarray:
         cc = self._config.criteria
-        pairs = m.points
         if cc.use_coordinate_difference and len(pairs):
             resid = new.points.uv_px[pairs[:, 1]] - apply_homography(
-                m.h_ab_points, old.points.uv_px[pairs[:, 0]])
+                h_ab, old.points.uv_px[pairs[:, 0]])
             ok = crit.coordinate_difference_ok(resid, cc.coordinate_difference_sigmas,
                                                cc.coordinate_difference_floor_px)
             stats.rejected_coordinate_difference += int((~ok).sum())
@@ -274,7 +303,7 @@ class Frontend:
     def _baseline_pair(self, old: _Stored, new: _Stored, stats: FrameStats,
                        nstats: NeighbourStats) -> _Ties:
         cfg = self._config
-        t0 = time.perf_counter()
+        t0 = self._clock()
         pairs = np.zeros((0, 2), int)
         if len(old.points) >= 2 and len(new.points) >= 2:
             knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(new.points.descriptors.astype(np.float32),
@@ -293,7 +322,7 @@ class Frontend:
         else:
             pairs = pairs[:0]
         nstats.accepted_point_matches = len(pairs)
-        stats.time_matching_ms += _ms(t0)
+        stats.time_matching_ms += self._ms(t0)
         return _Ties([('p', int(i)) for i in pairs[:, 0]], [('p', int(j)) for j in pairs[:, 1]],
                      old.points.uv_px[pairs[:, 0]], new.points.uv_px[pairs[:, 1]],
                      [TieKind.POINT] * len(pairs))

@@ -276,25 +276,27 @@ def match_lines(a: LineFeatures, b: LineFeatures, h_ab: np.ndarray, gate_px: flo
     db = sb[:, 2:] - sb[:, :2]
     lb = np.maximum(np.hypot(db[:, 0], db[:, 1]), 1e-9)
     ub = db / lb[:, None]
-    da = pa[:, 2:] - pa[:, :2]
+    da = np.where(ok[:, None], pa[:, 2:] - pa[:, :2], 0.0)
     la = np.maximum(np.hypot(da[:, 0], da[:, 1]), 1e-9)
     ua = da / la[:, None]
-    cos = ub @ ua.T  # (Nb, Na) directed angle
-    cand = (cos >= math.cos(math.radians(config.line_angle_gate_deg))) & ok[None, :]
-    mb = 0.5 * (sb[:, :2] + sb[:, 2:])
-    ma = 0.5 * (pa[:, :2] + pa[:, 2:])
-    rel = ma[None, :, :] - sb[None, :, :2].transpose(1, 0, 2)  # a-mid relative to b-start
-    nb = np.stack([-ub[:, 1], ub[:, 0]], axis=1)
-    perp_a_to_b = np.abs(np.einsum('bak,bk->ba', rel, nb))
-    along = np.einsum('bak,bk->ba', rel, ub)
-    rel2 = mb[:, None, :] - pa[None, :, :2]
-    na = np.stack([-ua[:, 1], ua[:, 0]], axis=1)
-    perp_b_to_a = np.abs(np.einsum('bak,ak->ba', rel2, na))
-    cand &= (perp_a_to_b <= gate_px) & (perp_b_to_a <= gate_px)
-    # Overlap along b's direction: a's projected interval must meet [0, lb].
-    half = 0.5 * la[None, :]
-    cand &= (along + half >= 0) & (along - half <= lb[:, None])
-    jb, ia = np.nonzero(cand)
+    # Directed angle first (one matrix product), then exact tests on the surviving pairs only.
+    cos = ub @ ua.T
+    jb, ia = np.nonzero((cos >= math.cos(math.radians(config.line_angle_gate_deg)))
+                        & ok[None, :])
+    mb = 0.5 * (sb[jb, :2] + sb[jb, 2:])
+    ma = 0.5 * (pa[ia, :2] + pa[ia, 2:])
+    near = np.linalg.norm(ma - mb, axis=1) <= gate_px + 0.5 * (la[ia] + lb[jb])
+    jb, ia, mb, ma = jb[near], ia[near], mb[near], ma[near]
+    u_b, u_a = ub[jb], ua[ia]
+    rel = ma - sb[jb, :2]  # a's midpoint relative to b's start
+    perp_a = np.abs(rel[:, 0] * u_b[:, 1] - rel[:, 1] * u_b[:, 0])
+    along = rel[:, 0] * u_b[:, 0] + rel[:, 1] * u_b[:, 1]
+    rel2 = mb - pa[ia, :2]
+    perp_b = np.abs(rel2[:, 0] * u_a[:, 1] - rel2[:, 1] * u_a[:, 0])
+    half = 0.5 * la[ia]
+    keep = ((perp_a <= gate_px) & (perp_b <= gate_px) & (along + half >= 0)
+            & (along - half <= lb[jb]))  # overlap along b's direction
+    jb, ia = jb[keep], ia[keep]
     if len(jb) == 0:
         return np.zeros((0, 2), int)
     cost = hamming(b.descriptors[jb], a.descriptors[ia]).astype(np.float64)

@@ -71,6 +71,12 @@ def detect_points(gray: np.ndarray, mask: np.ndarray | None = None,
     if desc is None or len(keypoints) == 0:
         return PointFeatures.empty()
     uv = np.array([k.pt for k in keypoints], dtype=np.float64)
+    if config.max_size_px > 0:
+        size = np.array([k.size for k in keypoints]) / s
+        small = size <= config.max_size_px
+        uv, desc = uv[small], desc[small]
+        if len(uv) == 0:
+            return PointFeatures.empty()
     # Pixel centres at integers: scaling maps centre to centre.
     if s != 1.0:
         factor = np.array([crop.shape[1] / (c1 - c0), crop.shape[0] / (r1 - r0)])

@@ -1,0 +1,45 @@
+"""Point features: SIFT on the background mask, at full or reduced scale."""
+
+import cv2
+import numpy as np
+from synthetic_scenes import textured
+
+from pv_thermal_matcher.core.config import PointConfig
+from pv_thermal_matcher.core.points import detect_points
+
+
+def test_sift_finds_points_inside_the_mask_only():
+    gray = textured()
+    mask = np.zeros_like(gray)
+    mask[100:300, 200:500] = 255
+    pts = detect_points(gray, mask)
+    assert len(pts) > 50
+    assert pts.descriptors.shape == (len(pts), 128) and pts.descriptors.dtype == np.uint8
+    u, v = pts.uv_px[:, 0], pts.uv_px[:, 1]
+    assert (u >= 199).all() and (u <= 500).all() and (v >= 99).all() and (v <= 300).all()
+
+
+def test_half_scale_keypoints_land_on_full_resolution_pixels():
+    gray = textured(seed=1)
+    full = detect_points(gray)
+    half = detect_points(gray, config=PointConfig(scale=0.5))
+    assert len(half) > 20
+    # Each half-scale keypoint has a full-scale keypoint close by (same blob).
+    d = np.linalg.norm(half.uv_px[:, None, :] - full.uv_px[None, :, :], axis=2).min(axis=1)
+    assert np.median(d) < 1.5
+
+
+def test_shifted_image_gives_shifted_points():
+    gray = textured(seed=2)
+    shifted = cv2.warpAffine(gray, np.float32([[1, 0, 7], [0, 1, -4]]), gray.shape[::-1],
+                             borderMode=cv2.BORDER_REFLECT)
+    a, b = detect_points(gray), detect_points(shifted)
+    d = np.linalg.norm((a.uv_px + [7, -4])[:, None, :] - b.uv_px[None], axis=2).min(axis=1)
+    assert (d < 0.5).mean() > 0.8
+
+
+def test_blank_image_empty_mask_and_zero_budget_give_no_points():
+    gray = textured()
+    assert len(detect_points(np.full((80, 80), 9, np.uint8))) == 0
+    assert len(detect_points(gray, np.zeros_like(gray))) == 0
+    assert len(detect_points(gray, config=PointConfig(max_points=0))) == 0
