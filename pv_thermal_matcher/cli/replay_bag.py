@@ -12,7 +12,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument('--rate', type=float, default=1.0, help='time factor (2 = twice as fast)')
     p.add_argument('--start-offset', type=float, default=0.0, metavar='S',
                    help='skip the first S seconds of the bag')
+    p.add_argument('--duration', type=float, default=0.0, metavar='S',
+                   help='play only S seconds of the bag (after the offset; default: all)')
     p.add_argument('--loop', action='store_true', help='play the bag again and again')
+    p.add_argument('--preload', action='store_true',
+                   help='read the bag into memory first (exact timing at high rates)')
     p.add_argument('--topics', nargs='+', default=[], metavar='TOPIC',
                    help='play only these topics (default: all)')
     p.add_argument('--remap', nargs='+', default=[], metavar='FROM:=TO',
@@ -46,6 +50,7 @@ def main(args: list[str] | None = None) -> int:
         remap[src] = dst
     try:
         options = ReplayOptions(rate=opts.rate, start_offset_s=opts.start_offset, loop=opts.loop,
+                                duration_s=opts.duration, preload=opts.preload,
                                 topics=tuple(opts.topics), remap=remap, clock=opts.clock,
                                 clock_hz=opts.clock_hz,
                                 wait_for_subscribers_s=opts.wait_for_subscribers,

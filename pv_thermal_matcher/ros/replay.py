@@ -48,13 +48,16 @@ class ReplayOptions:
     wait_for_subscribers_s: float = 0.0  # wait until every publisher is matched (or timeout)
     reliable: bool = True  # publishers' reliability (reliable also serves best-effort readers)
     depth: int = 100
+    duration_s: float = 0.0  # play only this much bag time after the start offset; 0: all
+    preload: bool = False  # read the whole bag into memory first (exact timing at high rates)
 
     def __post_init__(self) -> None:
         if not self.rate > 0:
             msg = f'rate must be > 0, got {self.rate}'
             raise BagError(msg)
-        if self.start_offset_s < 0 or self.clock_hz <= 0 or self.depth < 1:
-            msg = 'start offset must be >= 0, clock rate > 0 and depth >= 1'
+        if self.start_offset_s < 0 or self.duration_s < 0 or self.clock_hz <= 0 \
+                or self.depth < 1:
+            msg = 'start offset and duration must be >= 0, clock rate > 0 and depth >= 1'
             raise BagError(msg)
 
 
@@ -93,6 +96,9 @@ class BagReplayer(Node):
             self._clock_pub = self.create_publisher(Clock, '/clock', 10)
         self.published = 0
         self._topics: dict[str, str] | None = None
+        self._preloaded: list[RawMessage] | None = None
+        #: Called after each publish with the message and the monotonic time (s) it was sent.
+        self.on_publish: Callable[[RawMessage, float], None] | None = None
 
     def topics(self) -> dict[str, str]:
         """Topic -> type of what will be played (the bag's summary, selection applied)."""
@@ -147,7 +153,10 @@ class BagReplayer(Node):
         first_ns = None
         wall0 = 0.0
         next_clock = 0.0
-        for m in iter_bag_raw(self.bag, self.options.topics):
+        if o.preload and self._preloaded is None:
+            self._preloaded = list(iter_bag_raw(self.bag, o.topics))
+        messages = self._preloaded if o.preload else iter_bag_raw(self.bag, o.topics)
+        for m in messages:
             if not should_continue():
                 return
             if first_ns is None:
@@ -155,6 +164,8 @@ class BagReplayer(Node):
                 wall0 = time.monotonic()
             if m.log_time_ns < first_ns:
                 continue
+            if o.duration_s and m.log_time_ns > first_ns + o.duration_s * _NS:
+                return
             target = wall0 + (m.log_time_ns - first_ns) / _NS / o.rate
             while True:
                 now = time.monotonic()
@@ -170,3 +181,5 @@ class BagReplayer(Node):
                 time.sleep(min(wait, 0.1))
             self._publisher(m.topic, m.typename).publish(m.data)
             self.published += 1
+            if self.on_publish is not None:
+                self.on_publish(m, time.monotonic())
