@@ -400,7 +400,11 @@ def rms_adjustment_vs_gnss_m(cameras: Sequence[CameraEstimate],
 
 def export_run(run: ColmapRun, out_dir: Path, enu: EnuFrame, priors: dict[int, CameraPose],
                wall_s: float, method: str = 'colmap') -> dict[str, object]:
-    """cameras.csv, tie_points.csv, priors.csv and summary.json of a run; returns the summary."""
+    """cameras.csv, tie_points.csv, priors.csv and summary.json of a run; returns the summary.
+
+    The summary uses process_bag's summary.json names (io/report_table.py) where they exist:
+    tie points are tracks, observations are the paper's "points".
+    """
     from pv_thermal_matcher.io import exports
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -419,7 +423,7 @@ def export_run(run: ColmapRun, out_dir: Path, enu: EnuFrame, priors: dict[int, C
         'observations_used': run.used_observations, 'models': run.models,
         'mean_reprojection_error_px': run.mean_reprojection_error_px,
         'similarity_scale': run.similarity_scale,
-        'rms_adjustment_vs_gnss_m': rms_adjustment_vs_gnss_m(run.cameras, priors),
+        'adjustment_rms_m': rms_adjustment_vs_gnss_m(run.cameras, priors),
         'seconds_per_image': wall_s / max(run.images_total, 1),
         'timings_s': run.timings_s,
     }

@@ -5,9 +5,11 @@ contract) writes into ``run_dir``:
 
 * ``cameras.csv`` (required): the adjusted cameras; ``tie_points.csv`` (required): observations;
 * ``priors.csv`` (optional, the cameras.csv columns): the GNSS/attitude prior of every image, for
-  the trajectory and the adjustments vs GNSS (the paper's Table 2 metric);
+  the trajectory and the adjustments vs GNSS (the paper's Table 2 metric); the simulator's
+  ``truth/priors.csv`` is used when the run has none;
 * ``frame_stats.csv`` (optional, :mod:`.frame_stats_csv`): per-image counts, rejections, timings;
-* ``cameras.txt`` (optional, COLMAP text model): the intrinsics; the H20T defaults otherwise;
+* ``colmap/cameras.txt`` or ``cameras.txt`` (optional, COLMAP text model): the intrinsics; the
+  H20T defaults otherwise;
 * ``summary.json`` (optional): a flat dict of headline numbers shown as a table.
 
 Tie points are triangulated here from the exported cameras (least-squares ray intersection), so
@@ -122,8 +124,12 @@ def _read_intrinsics(path: Path) -> CameraIntrinsics:
     raise InputError(msg)
 
 
-def load_run(run_dir: str | Path, *, intrinsics: CameraIntrinsics | None = None) -> RunData:
-    """Read a run directory (see the module docstring); InputError when cameras.csv is missing."""
+def load_run(run_dir: str | Path, *, intrinsics: CameraIntrinsics | None = None,
+             priors_csv: str | Path | None = None) -> RunData:
+    """Read a run directory (see the module docstring); InputError when cameras.csv is missing.
+
+    ``priors_csv``: the GNSS/attitude priors when the run folder has no priors.csv.
+    """
     from ..core.geometry import matrix_from_quaternion_xyzw
 
     run_dir = Path(run_dir)
@@ -133,6 +139,8 @@ def load_run(run_dir: str | Path, *, intrinsics: CameraIntrinsics | None = None)
         raise InputError(msg)
     stamps, geo, quat = _read_cameras(cam_path)
     prior_path = run_dir / 'priors.csv'
+    if not prior_path.is_file() and priors_csv is not None:
+        prior_path = Path(priors_csv)
     p_stamps, p_geo, _ = (_read_cameras(prior_path) if prior_path.is_file()
                           else (np.zeros(0, np.int64), np.zeros((0, 3)), None))
     anchor = p_geo if len(p_geo) else geo
@@ -147,8 +155,9 @@ def load_run(run_dir: str | Path, *, intrinsics: CameraIntrinsics | None = None)
     tie_path = run_dir / 'tie_points.csv'
     ties = exports.read_tie_points_csv(tie_path) if tie_path.is_file() else []
     if intrinsics is None:
-        cams_txt = run_dir / 'cameras.txt'
-        intrinsics = _read_intrinsics(cams_txt) if cams_txt.is_file() else CameraIntrinsics()
+        found = [p for p in (run_dir / 'colmap' / 'cameras.txt', run_dir / 'cameras.txt')
+                 if p.is_file()]
+        intrinsics = _read_intrinsics(found[0]) if found else CameraIntrinsics()
     stats_path = run_dir / 'frame_stats.csv'
     summary_path = run_dir / 'summary.json'
     return RunData(
@@ -220,56 +229,79 @@ def _png(fig: plt.Figure) -> bytes:
     return buf.getvalue()
 
 
-def _truth_positions(truth_dir: Path | None, run: RunData) -> dict[int, np.ndarray]:
-    """True camera centres by stamp in the run's ENU frame (empty without truth).
+def _truth_folder(truth_dir: Path) -> Path:
+    """The simulator's truth folder: ``truth_dir`` itself or its ``truth/``."""
+    for folder in (truth_dir, truth_dir / 'truth'):
+        if (folder / 'cameras.csv').is_file():
+            return folder
+    msg = f'{truth_dir}: no truth cameras.csv'
+    raise InputError(msg)
 
-    Reads the simulator's ``truth/cameras.csv`` (the export contract with the exact poses);
-    ``truth_dir`` may be the truth folder itself or the survey folder that holds it.
-    """
+
+def _truth_positions(truth_dir: Path | None, run: RunData) -> dict[int, np.ndarray]:
+    """True camera centres by stamp in the run's ENU frame (empty without truth), from the
+    simulator's ``truth/cameras.csv`` (the export contract with the exact poses)."""
     if truth_dir is None:
         return {}
-    path = truth_dir / 'cameras.csv'
-    if not path.is_file():
-        path = truth_dir / 'truth' / 'cameras.csv'
-    if not path.is_file():
-        msg = f'{truth_dir}: no truth cameras.csv'
-        raise InputError(msg)
-    stamps, geo, _ = _read_cameras(path)
+    stamps, geo, _ = _read_cameras(truth_dir / 'cameras.csv')
     pos = run.enu.enu_from_geodetic(geo[:, 0], geo[:, 1], geo[:, 2])
     return {int(s): p for s, p in zip(stamps, pos, strict=True)}
 
 
-def _view(ax: plt.Axes, run: RunData, truth: Mapping[int, np.ndarray],
-          shown: np.ndarray) -> int:
-    """Limit a plan view to the survey (GNSS prior, else truth, else the cameras) plus a margin
-    of about an image footprint, so one lost camera or a far point does not shrink the picture;
-    returns how many of ``shown`` (N, 2+) lie outside."""
+def _plan_axes(run: RunData, truth: Mapping[int, np.ndarray], *, colorbar: bool = False
+               ) -> tuple[plt.Figure, plt.Axes, tuple[np.ndarray, np.ndarray] | None]:
+    """A plan-view figure sized to the survey's shape, limited to the survey (GNSS prior, else
+    truth, else the cameras) plus a margin, so one lost camera or a far point does not shrink
+    the picture; returns the figure, its axes and the (low, high) east/north box."""
     if len(run.prior_positions_enu_m):
         ref = run.prior_positions_enu_m
     elif truth:
         ref = np.array(list(truth.values()))
     else:
         ref = run.positions_enu_m
-    if not len(ref):
-        return 0
-    span = ref[:, :2].max(axis=0) - ref[:, :2].min(axis=0)
-    margin = 15.0 + 0.1 * float(span.max())
-    lo, hi = ref[:, :2].min(axis=0) - margin, ref[:, :2].max(axis=0) + margin
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
+    box = None
+    aspect = 1.0
+    if len(ref):
+        span = ref[:, :2].max(axis=0) - ref[:, :2].min(axis=0)
+        margin = 6.0 + 0.1 * float(span.max())
+        box = (ref[:, :2].min(axis=0) - margin, ref[:, :2].max(axis=0) + margin)
+        extent = box[1] - box[0]
+        aspect = float(extent[1] / extent[0])
+    width = _FIGSIZE[0] * (0.85 if colorbar else 0.75)
+    height = min(9.0, max(3.5, width * aspect + 0.8))
+    fig, ax = plt.subplots(figsize=(width + (1.2 if colorbar else 0.0), height))
+    if box is not None:
+        ax.set_xlim(box[0][0], box[1][0])
+        ax.set_ylim(box[0][1], box[1][1])
     ax.set_aspect('equal', adjustable='box')
-    if not len(shown):
+    ax.set_xlabel('east (m)')
+    ax.set_ylabel('north (m)')
+    return fig, ax, box
+
+
+def _outside(box: tuple[np.ndarray, np.ndarray] | None, points: np.ndarray) -> int:
+    """How many points (N, 2+) lie outside the plan-view box."""
+    if box is None or not len(points):
         return 0
-    inside = np.all((shown[:, :2] >= lo) & (shown[:, :2] <= hi), axis=1)
+    inside = np.all((points[:, :2] >= box[0]) & (points[:, :2] <= box[1]), axis=1)
     return int((~inside).sum())
 
 
+def _nice_factor(value: float) -> int:
+    """The largest 1-2-5 step not above ``value`` (at least 1): an arrow magnification."""
+    if not math.isfinite(value) or value <= 1.0:
+        return 1
+    exp = 10 ** math.floor(math.log10(value))
+    return int(max(m * exp for m in (1, 2, 5) if m * exp <= value))
+
+
 def figure_trajectory(run: RunData, truth: Mapping[int, np.ndarray]) -> bytes:
-    """Plan view of the flight: GNSS prior, adjusted cameras, truth; unaligned images marked."""
-    fig, ax = plt.subplots(figsize=(_FIGSIZE[0], _FIGSIZE[1] * 1.25))
+    """Plan view of the flight: GNSS prior, adjusted cameras, truth, and the adjustment
+    (adjusted - GNSS) as magnified arrows; unaligned images circled in red."""
+    fig, ax, box = _plan_axes(run, truth)
     if len(run.prior_positions_enu_m):
         p = run.prior_positions_enu_m
-        ax.plot(p[:, 0], p[:, 1], '-', color='0.75', lw=0.8, zorder=1)
+        ax.plot(p[:, 0], p[:, 1], '-', color='0.8', lw=0.8, zorder=1)
         ax.scatter(p[:, 0], p[:, 1], s=10, marker='x', color='0.45', label='GNSS prior', zorder=2)
         aligned = set(run.stamps_ns.tolist())
         lost = np.array([s not in aligned for s in run.prior_stamps_ns.tolist()], dtype=bool)
@@ -282,13 +314,21 @@ def figure_trajectory(run: RunData, truth: Mapping[int, np.ndarray]) -> bytes:
                    zorder=3)
     q = run.positions_enu_m
     ax.scatter(q[:, 0], q[:, 1], s=9, color='tab:blue', label=f'adjusted ({len(q)})', zorder=4)
-    ax.set_xlabel('east (m)')
-    ax.set_ylabel('north (m)')
-    outside = _view(ax, run, truth, q)
+    adj = _adjustments(run)
+    if adj is not None and len(run.prior_positions_enu_m) > 1:
+        start = run.prior_positions_enu_m[adj[0]]
+        # Magnify the arrows so the median one is about the spacing between images.
+        gaps = np.linalg.norm(np.diff(run.prior_positions_enu_m[:, :2], axis=0), axis=1)
+        size = float(np.median(np.linalg.norm(adj[1][:, :2], axis=1)))
+        factor = _nice_factor(0.8 * float(np.median(gaps)) / size) if size > 0 else 1
+        ax.quiver(start[:, 0], start[:, 1], factor * adj[1][:, 0], factor * adj[1][:, 1],
+                  angles='xy', scale_units='xy', scale=1.0, color='tab:purple', width=0.004,
+                  zorder=6, label=f'adjusted - GNSS (x{factor})')
+    outside = _outside(box, q)
     ax.grid(alpha=0.3)
     ax.legend(loc='best', fontsize=8)
     ax.set_title('Flight trajectory (plan view)'
-                 + (f': {outside} adjusted cameras outside the view' if outside else ''))
+                 + (f'\n{outside} adjusted cameras outside the view' if outside else ''))
     return _png(fig)
 
 
@@ -332,7 +372,7 @@ def _adjustments(run: RunData) -> tuple[np.ndarray, np.ndarray] | None:
 
 def figure_cloud(run: RunData, tri: Triangulation, truth: Mapping[int, np.ndarray]) -> bytes:
     """Plan view of the triangulated tie points coloured by track length, cameras on top."""
-    fig, ax = plt.subplots(figsize=(_FIGSIZE[0], _FIGSIZE[1] * 1.25))
+    fig, ax, box = _plan_axes(run, truth, colorbar=True)
     if len(tri.points_enu_m):
         order = np.argsort(tri.track_length, kind='stable')  # long tracks drawn last
         p, n = tri.points_enu_m[order], tri.track_length[order]
@@ -342,9 +382,7 @@ def figure_cloud(run: RunData, tri: Triangulation, truth: Mapping[int, np.ndarra
         fig.colorbar(sc, ax=ax, label='observations per track', shrink=0.8)
     q = run.positions_enu_m
     ax.scatter(q[:, 0], q[:, 1], s=8, marker='^', color='tab:red', label='cameras')
-    ax.set_xlabel('east (m)')
-    ax.set_ylabel('north (m)')
-    outside = _view(ax, run, truth, tri.points_enu_m)
+    outside = _outside(box, tri.points_enu_m)
     ax.legend(loc='upper right', fontsize=8)
     ax.set_title(f'Tie-point cloud ({len(tri.points_enu_m)} points'
                  + (f', {outside} outside the view)' if outside else ')'))
@@ -557,9 +595,11 @@ def write_report(run_dir: str | Path, out_html: str | Path, *,
     ``comparison``: rows of the side-by-side table (one mapping per method, same keys).
     ``png_dir``: also save each figure there as ``<name>.png`` (for linking from a README).
     """
-    run = load_run(run_dir, intrinsics=intrinsics)
+    truth_path = _truth_folder(Path(truth_dir)) if truth_dir is not None else None
+    run = load_run(run_dir, intrinsics=intrinsics,
+                   priors_csv=truth_path / 'priors.csv' if truth_path is not None else None)
     tri = triangulate_tracks(run)
-    truth = _truth_positions(Path(truth_dir) if truth_dir is not None else None, run)
+    truth = _truth_positions(truth_path, run)
     numbers = run_numbers(run, tri, truth)
     figures: list[tuple[str, str, bytes | None]] = [
         ('trajectory', 'Flight trajectory: GNSS prior (grey x), adjusted cameras (blue), truth '
