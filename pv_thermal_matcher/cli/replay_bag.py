@@ -34,13 +34,15 @@ def _parser() -> argparse.ArgumentParser:
 def main(args: list[str] | None = None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
-    from rclpy.utilities import remove_ros_args
 
     from ..core.errors import BagError
     from ..ros.replay import BagReplayer, ReplayOptions
 
-    argv = sys.argv if args is None else ['replay_bag', *args]
-    opts = _parser().parse_args(remove_ros_args(argv)[1:])
+    argv = sys.argv[1:] if args is None else list(args)
+    # Our options end where the ROS arguments begin: rcl would take FROM:=TO for its own.
+    split = argv.index('--ros-args') if '--ros-args' in argv else len(argv)
+    opts = _parser().parse_args(argv[:split])
+    ros_argv = ['replay_bag', *argv[split:]]
     remap = {}
     for item in opts.remap:
         src, sep, dst = item.partition(':=')
@@ -58,7 +60,7 @@ def main(args: list[str] | None = None) -> int:
     except BagError as exc:
         print(f'replay_bag: {exc}', file=sys.stderr)
         return 2
-    rclpy.init(args=argv)
+    rclpy.init(args=ros_argv)
     node = BagReplayer(opts.bag, options)
     try:
         unmatched = node.prepare()
