@@ -42,7 +42,8 @@ VENV_BIN = Path(sys.executable).parent
 #: simulate_flight arguments of each named survey.
 SURVEYS: dict[str, list[str]] = {
     'default': [],
-    'utility': ['--layout', 'utility'],
+    # Utility-scale spacing, rows rotated 35 deg against the flight lines (as bench_matching).
+    'utility': ['--layout', 'utility', '--row-azimuth-deg', '215'],
     # 6 strips x 165 straight images + 5 turns x 2 images = 1000 images.
     'large': ['--strips', '6', '--images-per-strip', '165'],
 }
