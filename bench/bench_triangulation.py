@@ -56,7 +56,8 @@ def _score(est, truth_poses) -> dict:
             'rot_p95_deg': round(float(np.percentile(rot, 95)), 4)}
 
 
-def run_one(images: int, ties: str, seed: int, outliers: float, points: int) -> dict:
+def run_one(images: int, ties: str, seed: int, outliers: float, points: int,
+            smoother: dict) -> dict:
     from pv_thermal_matcher.core.config import SmootherConfig
     from pv_thermal_matcher.core.smoother import Smoother
 
@@ -71,15 +72,17 @@ def run_one(images: int, ties: str, seed: int, outliers: float, points: int) -> 
                                pixel_sigma_px=0.5, seed=seed)
         out['obs_per_image'] = round(data.total_observations / len(survey), 1)
         out['outlier_fraction'] = round(data.outlier_observations / data.total_observations, 3)
-        sm = Smoother(SmootherConfig(pixel_sigma_px=0.5))
+        sm = Smoother(SmootherConfig(**{'pixel_sigma_px': 0.5, **smoother}))
         t_start = time.perf_counter()
         for im in data.images:
             up = sm.add_image(im.stamp_ns, im.prior, data.intrinsics, im.observations)
             times.append(up.time_ms)
     else:
-        from pv_thermal_matcher.core.pipeline import Pipeline
+        from pv_thermal_matcher.core.config import replace
+        from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
 
-        pipe = Pipeline()
+        base = PipelineConfig()
+        pipe = Pipeline(replace(base, smoother=replace(base.smoother, **smoother)))
         sm = pipe.smoother
         frontend_ms = []
         for f in survey.frames():
@@ -146,17 +149,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--outliers', type=float, default=0.1, help='synthetic: wrong fraction')
     ap.add_argument('--points', type=int, default=150, help='synthetic: new points per image')
     ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument('--smoother', default='{}', metavar='JSON',
+                    help='SmootherConfig overrides, e.g. \'{"window_images": 2}\'')
     ap.add_argument('--one', action='store_true', help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one:
         print(json.dumps(run_one(args.images[0], args.ties, args.seed, args.outliers,
-                                 args.points)))
+                                 args.points, json.loads(args.smoother))))
         return 0
     results = []
     for n in args.images:
         cmd = [sys.executable, __file__, '--one', '--images', str(n), '--ties', args.ties,
                '--outliers', str(args.outliers), '--points', str(args.points),
-               '--seed', str(args.seed)]
+               '--seed', str(args.seed), '--smoother', args.smoother]
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         if proc.returncode != 0:
             print(proc.stderr, file=sys.stderr)

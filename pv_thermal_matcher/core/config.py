@@ -365,10 +365,10 @@ class SmootherConfig:
     gnss_increment_sigma_up_m: float = 0.3  # ... and up (white noise x sqrt 2 + wander step)
     gnss_increment_max_gap_s: float = 10.0  # fixes farther apart share less of their error
     # Attitude errors are correlated too (a bias of ~1 deg over minutes): at the prior's own
-    # sigma, hundreds of images would pin the block's orientation to that bias (measured: 0.4 m
-    # absolute error at the ends of a 118-image block, worse than the GNSS); tie points and the
+    # sigma, hundreds of images pin the block's orientation to that bias (measured on 118
+    # images: 0.51 m absolute X error at 1x, 0.15 m at 20x, GNSS 0.11 m); tie points and the
     # GNSS track orient the block, the attitude only starts and regularises it.
-    attitude_sigma_scale: float = 5.0
+    attitude_sigma_scale: float = 20.0
     attitude_sigma_min_deg: float = 0.2  # floor of the attitude prior sigma
     # Weak prior on each tie point: no rank-deficient two-view point. Thousands of them add up,
     # so it must be very weak or they hold the block where it was (they once held it 2 m off).

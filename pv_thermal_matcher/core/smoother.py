@@ -503,7 +503,8 @@ class Smoother:
                              cfg.gnss_sigma_min_m)
             graph.add(gtsam.GPSFactor(X(ci), cam.prior.pose.position_enu_m,
                                       gtsam.noiseModel.Diagonal.Sigmas(sig)))
-            rot_sig = math.radians(max(cam.prior.attitude_sigma_deg, cfg.attitude_sigma_min_deg))
+            rot_sig = math.radians(max(cam.prior.attitude_sigma_deg * cfg.attitude_sigma_scale,
+                                       cfg.attitude_sigma_min_deg))
             graph.add(gtsam.PoseRotationPrior3D(X(ci), gtsam.Rot3(cam.prior.pose.enu_from_optical),
                                                 gtsam.noiseModel.Isotropic.Sigma(3, rot_sig)))
         self._add_gnss_increments(graph, free, free_set)
