@@ -572,6 +572,34 @@ def _kv_table(values: Mapping[str, object]) -> str:
     return f'<table class="kv"><tbody>{body}</tbody></table>'
 
 
+def _relative(path: Path, start: Path) -> str:
+    import os
+
+    return Path(os.path.relpath(path.resolve(), start.resolve())).as_posix()
+
+
+def markdown_table(rows: Sequence[Mapping[str, object]]) -> str:
+    """A Markdown pipe table of rows (one mapping each; columns from the first row)."""
+    columns = list(rows[0])
+    lines = ['| ' + ' | '.join(columns) + ' |', '|' + '---|' * len(columns)]
+    lines += ['| ' + ' | '.join(_fmt(r.get(c, '')) for c in columns) + ' |' for r in rows]
+    return '\n'.join(lines)
+
+
+def _write_markdown(path: Path, title: str, numbers: Mapping[str, object],
+                    comparison: Sequence[Mapping[str, object]] | None,
+                    figures: Sequence[tuple[str, str, Path]]) -> None:
+    parts = [f'# {title}', '', markdown_table([{'quantity': k, 'value': v}
+                                                 for k, v in numbers.items()]), '']
+    if comparison:
+        parts += ['## Comparison with the peers (same survey, same machine, one run)', '',
+                  markdown_table(comparison), '']
+    for name, caption, png in figures:
+        parts += [f'![{name}]({_relative(png, path.parent)})', '', f'*{caption}*', '']
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text('\n'.join(parts), encoding='utf-8')
+
+
 _CSS = """
 body { font-family: system-ui, sans-serif; max-width: 1100px; margin: 2em auto; color: #222; }
 h1 { font-size: 1.5em; }
@@ -589,12 +617,18 @@ def write_report(run_dir: str | Path, out_html: str | Path, *,
                  comparison: Sequence[Mapping[str, object]] | None = None,
                  truth_dir: str | Path | None = None, title: str | None = None,
                  intrinsics: CameraIntrinsics | None = None,
-                 png_dir: str | Path | None = None) -> dict[str, object]:
+                 png_dir: str | Path | None = None, embed: bool = True,
+                 markdown: str | Path | None = None) -> dict[str, object]:
     """Write the HTML report of ``run_dir`` to ``out_html``; returns the headline numbers.
 
     ``comparison``: rows of the side-by-side table (one mapping per method, same keys).
-    ``png_dir``: also save each figure there as ``<name>.png`` (for linking from a README).
+    ``png_dir``: also save each figure there as ``<name>.png``; with ``embed=False`` the HTML
+    links those files instead of embedding them (smaller, for a repository). ``markdown``: also
+    write a Markdown twin that links the PNGs (renders on code hosts; needs ``png_dir``).
     """
+    if (markdown is not None or not embed) and png_dir is None:
+        msg = 'write_report: markdown output and embed=False need png_dir'
+        raise InputError(msg)
     truth_path = _truth_folder(Path(truth_dir)) if truth_dir is not None else None
     run = load_run(run_dir, intrinsics=intrinsics,
                    priors_csv=truth_path / 'priors.csv' if truth_path is not None else None)
@@ -631,14 +665,17 @@ def write_report(run_dir: str | Path, out_html: str | Path, *,
                   html_table(comparison)]
     if png_dir is not None:
         Path(png_dir).mkdir(parents=True, exist_ok=True)
-    for name, caption, png in figures:
-        if png is None:
-            continue
+    shown = [(name, caption, png) for name, caption, png in figures if png is not None]
+    for name, caption, png in shown:
         if png_dir is not None:
             (Path(png_dir) / f'{name}.png').write_bytes(png)
-        data = base64.b64encode(png).decode('ascii')
-        parts.append(f'<figure><img alt="{name}" src="data:image/png;base64,{data}">'
+        src = (f'data:image/png;base64,{base64.b64encode(png).decode("ascii")}' if embed
+               else _relative(Path(png_dir) / f'{name}.png', Path(out_html).parent))
+        parts.append(f'<figure><img alt="{name}" src="{html.escape(src)}">'
                      f'<figcaption>{html.escape(caption)}</figcaption></figure>')
+    if markdown is not None:
+        _write_markdown(Path(markdown), title or f'Run report: {Path(run_dir).name}', numbers,
+                        comparison, [(n, c, Path(png_dir) / f'{n}.png') for n, c, _ in shown])
     doc = ('<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
            f'<title>{html.escape(title or "pv_thermal_matcher report")}</title>'
            f'<style>{_CSS}</style></head><body>\n' + '\n'.join(parts) + '\n</body></html>\n')

@@ -104,3 +104,16 @@ def test_report_with_truth_adds_camera_errors(tmp_path):
     (truth / 'cameras.csv').write_text((tmp_path / 'run' / 'cameras.csv').read_text())
     numbers = write_report(tmp_path / 'run', tmp_path / 'r.html', truth_dir=truth)
     assert numbers['camera error vs truth X/Y/Z (m)'] == '0.000/0.000/0.000'
+
+
+def test_linked_report_and_markdown_twin_point_at_the_pngs(tmp_path):
+    _tiny_run(tmp_path / 'run')
+    docs = tmp_path / 'docs'
+    write_report(tmp_path / 'run', docs / 'report.html', png_dir=docs, embed=False,
+                 markdown=docs / 'README.md', comparison=[{'method': 'ours', 'aligned': '10/10'}])
+    text = (docs / 'report.html').read_text()
+    assert 'base64' not in text and 'src="trajectory.png"' in text
+    md = (docs / 'README.md').read_text()
+    assert '![cloud](cloud.png)' in md and '| ours | 10/10 |' in md
+    with pytest.raises(InputError, match='need png_dir'):
+        write_report(tmp_path / 'run', docs / 'r.html', embed=False)
