@@ -32,6 +32,7 @@ import numpy as np
 from ..core.config import check_choice, check_range
 from ..core.geometry import CameraIntrinsics, CameraPose
 from .scene import Scene
+from .thermal import ThermalModel
 
 PALETTES = ('ironbow', 'whitehot', 'celsius', 'counts')
 PALETTE_ENCODINGS = {'ironbow': 'rgb8', 'whitehot': 'mono8', 'celsius': '32FC1',
@@ -116,6 +117,7 @@ class Renderer:
     def __init__(self, scene: Scene, intrinsics: CameraIntrinsics, config: RenderConfig,
                  seed: int) -> None:
         self.scene = scene
+        self.thermal = ThermalModel(scene)
         self.intrinsics = intrinsics
         self.config = config
         self.seed = seed
@@ -139,7 +141,7 @@ class Renderer:
         dirs = self._dirs_cam @ np.ascontiguousarray(pose.enu_from_optical.T)
         hits = self.scene.intersect(pose.position_enu_m, dirs)
         footprint = hits.t / self.intrinsics.fx_px
-        temp = self.scene.shade(hits, dirs, footprint)
+        temp = self.thermal.shade(hits, dirs, footprint)
         depth = (hits.t * self._cos_axis).astype(np.float32)
         return temp.reshape(h, w), depth.reshape(h, w), hits.surface_id.reshape(h, w)
 

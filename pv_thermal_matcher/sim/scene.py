@@ -1,30 +1,28 @@
-"""A PV station with known 3D geometry and a daytime surface-temperature model.
+"""A PV station with known 3D geometry: layout and exact ray casting.
 
-Everything lives in the local ENU frame (metres); the bare ground is the plane up = 0, which is the
-scene's mean ground height. The station is laid out on a grid of blocks in a *site frame* rotated
-so that the rows run along its first axis (``row_azimuth_deg`` is the direction the tilted panels
-face, clockwise from north; 180 = south-facing rows that run east-west). Each block is one of:
+Everything lives in the local ENU frame (metres). The bare ground is a gentle terrain
+(``terrain_sigma_m``, default 0.5 m std over ~160 m wavelengths) around up = 0;
+``Scene.mean_ground_height_m`` is its mean over the extent (the paper's H_average). The station is
+laid out on a grid of blocks in a *site frame* rotated so that the rows run along its first axis
+(``row_azimuth_deg`` is the direction the tilted panels face, clockwise from north; 180 =
+south-facing rows that run east-west); the block under the extent's centre is always PV. Each
+block is one of:
 
 * ``pv``: an array of parallel rows. A row is a chain of *tables* (``modules_per_table`` modules
   along the row, ``modules_up`` modules up the slope, portrait 1.0 x 1.7 m modules with 2 cm gaps
-  and aluminium frames). The tilted table surfaces are exact planes; module gaps, frames and cell
-  lines are rendered as pixel-footprint-weighted coverage, so they do not alias.
-* ``building``: a box with a flat roof (concrete or low-emissivity metal), optionally carrying a
-  dense rooftop array.
+  and aluminium frames); each row stands on the terrain at its centre. The tilted table surfaces
+  are exact planes; module gaps, frames and cell lines are left to the thermal model, which blends
+  them by pixel-footprint coverage.
+* ``building``: a box with a flat roof, optionally carrying a dense rooftop array.
 * ``vegetation`` / ``soil``: open ground, with trees (spheres) scattered on vegetation.
 
-Roads (service tracks on every block border, wider concrete roads every few blocks), textured grass
-and soil, and cool panel shadows (a shadow ray towards the sun) make up the ground.
-
-Temperatures are those of a sunny day (paper 2.1: panels above 60 deg C by default 55-65, ground
-much cooler): each module has its own offset (seeded hash of its index, so the station is
-reproducible from ``SceneConfig`` + seed alone), some modules carry a hot cell or a hot substring
-(bypass diode), and panels lose a little apparent temperature at oblique view (sky reflection).
-Repetition is real: every module of every row has the same geometry.
+Service tracks run on every block border and wider roads every few blocks (see
+:mod:`.thermal`, which also gives every surface its temperature). Repetition is real: every
+module of every row has the same geometry.
 
 Public API: :class:`RowGeometry`, :class:`SceneConfig`, :func:`scene_preset`, :data:`LAYOUTS`,
-:class:`Scene` (``Scene.build(config, seed, extent_en_m)``, ``scene.intersect(origins, dirs)``,
-``scene.shade(hits, dirs, footprint_m)``), :class:`Hits` and the surface kinds ``KIND_*``.
+:class:`Scene` (``Scene.build(config, seed, extent_en_m)``, ``scene.intersect(origins, dirs)``),
+:class:`Hits`, :class:`Terrain` and the surface kinds ``KIND_*``.
 """
 
 from __future__ import annotations
@@ -33,7 +31,6 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from ..core.config import check_choice, check_range
@@ -123,9 +120,11 @@ class SceneConfig:
     block_weights: tuple[float, float, float, float] = (0.8, 0.1, 0.07, 0.03)
     rooftop_array_probability: float = 0.7  # buildings carrying a rooftop array
     trees_per_hectare: float = 25.0  # on vegetation blocks and along roads
+    terrain_sigma_m: float = 0.5  # gentle undulation of the ground (std), tables follow it
+    terrain_wavelength_m: float = 160.0
     sun_azimuth_deg: float = 200.0
     sun_elevation_deg: float = 58.0
-    panel_temperature_c: float = 58.0  # paper 2.1: PV panels generally above 60 deg C in sun
+    panel_temperature_c: float = 62.0  # paper 2.1: PV panels in the sun generally above 60 deg C
     array_sigma_c: float = 2.0  # array-to-array spread
     module_sigma_c: float = 1.0  # module-to-module spread
     cell_sigma_c: float = 0.25
@@ -163,6 +162,8 @@ class SceneConfig:
             raise ConfigError(msg)
         check_range(self, 'rooftop_array_probability', 0.0, 1.0)
         check_range(self, 'trees_per_hectare', 0.0, 500.0)
+        check_range(self, 'terrain_sigma_m', 0.0, 5.0)
+        check_range(self, 'terrain_wavelength_m', 20.0, 10000.0)
         check_range(self, 'sun_azimuth_deg', -360.0, 360.0)
         check_range(self, 'sun_elevation_deg', 5.0, 90.0)
         check_range(self, 'panel_temperature_c', -40.0, 120.0)
@@ -208,84 +209,39 @@ def scene_preset(name: str = 'dense', **overrides) -> SceneConfig:
 
 
 # ----------------------------------------------------------------------------------------------
-# Hashing and textures: the station is a pure function of (config, seed).
-
-
-def hash_uniform(*keys: np.ndarray) -> np.ndarray:
-    """Deterministic uniform [0, 1) float64 from integer keys (arrays broadcast; splitmix64)."""
-    h = np.full(np.broadcast(*keys).shape, 0x9E3779B97F4A7C15, dtype=np.uint64)
-    with np.errstate(over='ignore'):
-        for k in keys:
-            key = np.asarray(k).astype(np.int64).astype(np.uint64)
-            h = h ^ (key + np.uint64(0x632BE59BD9B4E019) + (h << np.uint64(6))
-                     + (h >> np.uint64(2)))
-            h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-            h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-            h = h ^ (h >> np.uint64(31))
-    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
-
-
-def _noise_tile(rng: np.random.Generator, size: int, beta: float) -> np.ndarray:
-    """Tileable 1/f^beta noise (size, size) float32 with zero mean and unit std."""
-    white = rng.standard_normal((size, size))
-    f = np.fft.fftfreq(size)
-    k = np.sqrt(f[:, None] ** 2 + f[None, :] ** 2)
-    k[0, 0] = 1.0
-    spec = np.fft.fft2(white) / k ** beta
-    spec[0, 0] = 0.0
-    out = np.real(np.fft.ifft2(spec))
-    return ((out - out.mean()) / out.std()).astype(np.float32)
-
-
-class _Texture:
-    """Multi-channel noise sampled in metres: each channel is a weighted sum of tiles at
-    incommensurate scales, so it never repeats visibly over a station (a single periodic tile would
-    plant false matches). ``weights`` is (layers, channels)."""
-
-    def __init__(self, rng: np.random.Generator, texel_m: tuple[float, ...], beta: float,
-                 weights: np.ndarray, size: int = 256) -> None:
-        w = np.asarray(weights, dtype=np.float32).reshape(len(texel_m), -1)
-        self.channels = w.shape[1]
-        self.layers = []
-        for texel, lw in zip(texel_m, w, strict=True):
-            tile = np.stack([_noise_tile(rng, size, beta) * c for c in lw], axis=2)
-            self.layers.append((np.ascontiguousarray(tile), texel, rng.uniform(0, size, 2)))
-        self.size = size
-
-    def sample(self, e_m: np.ndarray, n_m: np.ndarray) -> np.ndarray:
-        """Texture values (N, channels) float32 at east/north metres (N,)."""
-        n = e_m.size
-        out = np.zeros((n, self.channels), dtype=np.float32)
-        if n == 0:
-            return out
-        # cv2.remap wants 2D maps below 32767 per side: lay the samples out in rows of 1024
-        cols = 1024
-        rows = -(-n // cols)
-        pad = rows * cols - n
-        e32 = np.pad(e_m.reshape(-1).astype(np.float32), (0, pad)).reshape(rows, cols)
-        n32 = np.pad(n_m.reshape(-1).astype(np.float32), (0, pad)).reshape(rows, cols)
-        for tile, texel, offset in self.layers:
-            mx = np.mod(e32 * np.float32(1.0 / texel) + np.float32(offset[0]), self.size)
-            my = np.mod(n32 * np.float32(1.0 / texel) + np.float32(offset[1]), self.size)
-            val = cv2.remap(tile, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-            out += val.reshape(rows * cols, self.channels)[:n]
-        return out
-
-
-def _box_coverage(p: np.ndarray, half_fp: np.ndarray, a: float, b: float,
-                  period: float) -> np.ndarray:
-    """Fraction of the window [p - half_fp, p + half_fp] covered by the periodic band [a, b)."""
-    width = b - a
-
-    def cum(x: np.ndarray) -> np.ndarray:
-        q = np.floor(x / period)
-        return q * width + np.clip(x - q * period - a, 0.0, width)
-
-    return (cum(p + half_fp) - cum(p - half_fp)) / (2.0 * half_fp)
-
-
-# ----------------------------------------------------------------------------------------------
 # Scene objects
+
+
+class Terrain:
+    """Gentle ground undulation: a few long-wavelength cosines (seeded), std terrain_sigma_m."""
+
+    _WAVES = 4
+
+    def __init__(self, config: SceneConfig, seed: int) -> None:
+        rng = np.random.default_rng([seed, 17])
+        k = self._WAVES
+        angle = rng.uniform(0.0, 2 * math.pi, k)
+        wavelength = config.terrain_wavelength_m * rng.uniform(0.7, 1.4, k)
+        self._kx = 2 * math.pi * np.cos(angle) / wavelength
+        self._ky = 2 * math.pi * np.sin(angle) / wavelength
+        self._phase = rng.uniform(0.0, 2 * math.pi, k)
+        self._amp = config.terrain_sigma_m * math.sqrt(2.0 / k)  # var of a cosine: amp^2 / 2
+        self.max_slope = float(self._amp * np.sum(np.hypot(self._kx, self._ky)))
+        self.lowest_m = -self._amp * k  # no ground point is lower
+
+    def height(self, e_m: np.ndarray, n_m: np.ndarray) -> np.ndarray:
+        """Ground height (N,) float64 in metres (ENU up) at east/north (N,).
+
+        Evaluated in float32 (10x faster cosines; ~1e-6 m error): this function *is* the
+        terrain, so every ray and every test sees the same surface."""
+        e = np.asarray(e_m, dtype=np.float32)
+        n = np.asarray(n_m, dtype=np.float32)
+        out = np.zeros(np.broadcast(e, n).shape, dtype=np.float32)
+        if self._amp == 0.0:
+            return out.astype(np.float64)
+        for kx, ky, ph in zip(self._kx, self._ky, self._phase, strict=True):
+            out += np.cos(np.float32(kx) * e + np.float32(ky) * n + np.float32(ph))
+        return self._amp * out.astype(np.float64)
 
 
 @dataclass(frozen=True)
@@ -293,12 +249,13 @@ class PvArray:
     """Parallel rows in a local frame: x along the rows, y up the slope (horizontal), z up."""
 
     index: int
-    origin_enu_m: np.ndarray  # (3,) row 0's low edge at x = 0; z = mounting surface height
+    origin_enu_m: np.ndarray  # (3,) row 0's low edge at x = 0; z = lowest mounting surface
     azimuth_deg: float
     geometry: RowGeometry
     n_rows: int
     row_length_m: float
     temperature_c: float
+    row_dz_m: np.ndarray  # (n_rows,) >= 0: each row's mounting height above origin z (terrain)
 
     @property
     def axes(self) -> tuple[np.ndarray, np.ndarray]:
@@ -327,6 +284,7 @@ class Building:
     yaw_deg: float  # first axis direction, degrees counter-clockwise from east
     height_m: float
     metal_roof: bool
+    base_m: float = 0.0  # terrain height at the centre; the roof is at base_m + height_m
 
 
 @dataclass(frozen=True)
@@ -371,27 +329,24 @@ class Scene:
         self.arrays = arrays
         self.buildings = buildings
         self.trees = trees
-        rng = np.random.default_rng([seed, 7])
-        # ground channels: land cover (grass vs soil), soil, grass and gravel detail
-        self._ground_tex = _Texture(rng, (3.1, 0.87, 0.23, 0.061), 1.3,
-                                    [[1.0, 0.3, 0.2, 0.0], [0.3, 1.0, 0.8, 1.0],
-                                     [0.0, 0.6, 0.7, 0.6], [0.0, 0.35, 0.6, 0.3]])
-        self._roof_tex = _Texture(rng, (0.37, 0.089), 1.0, [[1.0], [0.5]])
-        self._tree_tex = _Texture(rng, (0.21, 0.07), 0.8, [[1.0], [0.8]])
         a = math.radians(config.row_azimuth_deg)
         self._site_x = np.array([-math.cos(a), math.sin(a)])  # along rows (EN)
         self._site_y = np.array([-math.sin(a), -math.cos(a)])  # across rows, up the slope
         self._site_origin = _site_origin(config, self.extent_en_m)
+        self.terrain = Terrain(config, seed)
+        e0, n0, e1, n1 = self.extent_en_m
+        ge, gn = np.meshgrid(np.linspace(e0, e1, 65), np.linspace(n0, n1, 65))
+        #: the paper's H_average: mean height of the bare ground over the extent
+        self.mean_ground_height_m = float(self.terrain.height(ge, gn).mean())
         # culling bound: nothing in the scene reaches higher
-        tops = [2.0] + [a.origin_enu_m[2] + a.geometry.low_edge_height_m
+        tops = [2.0] + [a.origin_enu_m[2] + float(a.row_dz_m.max()) + a.geometry.low_edge_height_m
                         + a.geometry.slope_length_m for a in arrays] \
-            + [b.height_m for b in buildings] + [tr.centre_enu_m[2] + tr.radius_m for tr in trees]
+            + [b.base_m + b.height_m for b in buildings] \
+            + [tr.centre_enu_m[2] + tr.radius_m for tr in trees]
         self.top_m = float(max(tops)) + 0.1
         el, az = math.radians(config.sun_elevation_deg), math.radians(config.sun_azimuth_deg)
         self.sun_dir_enu = np.array([math.cos(el) * math.sin(az), math.cos(el) * math.cos(az),
                                      math.sin(el)])
-
-    mean_ground_height_m = 0.0
 
     # ------------------------------------------------------------------------------------------
     @classmethod
@@ -403,6 +358,7 @@ class Scene:
             msg = f'scene extent must have positive size, got {extent_en_m}'
             raise ConfigError(msg)
         rng = np.random.default_rng([seed, 1])
+        terrain = Terrain(config, seed)
         a = math.radians(config.row_azimuth_deg)
         sx = np.array([-math.cos(a), math.sin(a)])
         sy = np.array([-math.sin(a), -math.cos(a)])
@@ -426,7 +382,7 @@ class Scene:
                 size_y = by - 2 * (half_track + config.block_margin_m)
                 if kind == 0:
                     arrays.append(cls._make_array(config, config.rows, rng, len(arrays), sx, sy,
-                                                  lo_x, lo_y, size_x, size_y, 0.0))
+                                                  lo_x, lo_y, size_x, size_y, terrain))
                 elif kind == 1:
                     shrink = rng.uniform(0.6, 0.9, 2)
                     hx, hy = size_x * shrink[0] / 2, size_y * shrink[1] / 2
@@ -434,44 +390,58 @@ class Scene:
                     c_en = c_site[0] * sx + c_site[1] * sy
                     height = float(rng.uniform(4.0, 10.0))
                     yaw = math.degrees(math.atan2(sx[1], sx[0]))
+                    base = float(terrain.height(c_en[0], c_en[1]))
                     buildings.append(Building(len(buildings), c_en, (hx, hy), yaw, height,
-                                              bool(rng.random() < 0.3)))
+                                              bool(rng.random() < 0.3), base))
                     if rng.random() < config.rooftop_array_probability:
                         m = 1.0
                         arrays.append(cls._make_array(
                             config, config.rooftop_rows, rng, len(arrays), sx, sy,
                             c_site[0] - hx + m, c_site[1] - hy + m, 2 * hx - 2 * m,
-                            2 * hy - 2 * m, height))
+                            2 * hy - 2 * m, base + height))
                 elif kind == 2:
                     area_ha = bx * by / 1e4
                     for _ in range(rng.poisson(config.trees_per_hectare * area_ha * 3.0)):
                         p = np.array([rng.uniform(lo_x, lo_x + size_x),
                                       rng.uniform(lo_y, lo_y + size_y)])
-                        trees.append(cls._make_tree(rng, len(trees), p[0] * sx + p[1] * sy))
+                        trees.append(cls._make_tree(rng, len(trees), p[0] * sx + p[1] * sy,
+                                                    terrain))
                 if kind != 0:  # roadside trees, never beside panel rows (they would shade them)
                     for _ in range(rng.poisson(config.trees_per_hectare * bx * by / 1e4 * 0.4)):
                         p = np.array([ox + rng.uniform(i * bx, (i + 1) * bx),
                                       oy + j * by + half_track + rng.uniform(2.0, 3.0)])
-                        trees.append(cls._make_tree(rng, len(trees), p[0] * sx + p[1] * sy))
+                        trees.append(cls._make_tree(rng, len(trees), p[0] * sx + p[1] * sy,
+                                                    terrain))
         return cls(config, seed, (e0, n0, e1, n1), arrays, buildings, trees)
 
     @staticmethod
     def _make_array(config: SceneConfig, geom: RowGeometry, rng: np.random.Generator, index: int,
                     sx: np.ndarray, sy: np.ndarray, lo_x: float, lo_y: float, size_x: float,
-                    size_y: float, base_height_m: float) -> PvArray:
+                    size_y: float, base: Terrain | float) -> PvArray:
+        """An array filling the site-frame rectangle; ``base`` is a roof height or the terrain,
+        which each row follows (its mounting height is the terrain at the row's centre)."""
         table_pitch = geom.table_length_m + geom.table_gap_m
         n_tables = max(1, int((size_x + geom.table_gap_m) // table_pitch))
         n_rows = max(1, int((size_y - geom.depth_m) // geom.row_pitch_m) + 1)
         length = n_tables * table_pitch - geom.table_gap_m
         origin_en = lo_x * sx + lo_y * sy
-        return PvArray(index, np.array([origin_en[0], origin_en[1], base_height_m]),
+        if isinstance(base, Terrain):
+            centres = (origin_en + length / 2 * sx)[None, :] \
+                + ((np.arange(n_rows) * geom.row_pitch_m + geom.depth_m / 2)[:, None] * sy)
+            row_z = base.height(centres[:, 0], centres[:, 1])
+        else:
+            row_z = np.full(n_rows, float(base))
+        return PvArray(index, np.array([origin_en[0], origin_en[1], float(row_z.min())]),
                        config.row_azimuth_deg, geom, n_rows, length,
-                       config.panel_temperature_c + float(rng.normal(0.0, config.array_sigma_c)))
+                       config.panel_temperature_c + float(rng.normal(0.0, config.array_sigma_c)),
+                       row_z - row_z.min())
 
     @staticmethod
-    def _make_tree(rng: np.random.Generator, index: int, en: np.ndarray) -> Tree:
+    def _make_tree(rng: np.random.Generator, index: int, en: np.ndarray, terrain: Terrain
+                   ) -> Tree:
         r = float(rng.uniform(1.3, 3.2))
-        return Tree(index, np.array([en[0], en[1], r + float(rng.uniform(1.5, 3.5))]), r)
+        z = float(terrain.height(en[0], en[1])) + r + float(rng.uniform(1.5, 3.5))
+        return Tree(index, np.array([en[0], en[1], z]), r)
 
     # ------------------------------------------------------------------------------------------
     # Ray casting
@@ -497,15 +467,13 @@ class Scene:
         w_m = np.zeros(n)
         dz = d[:, 2]
         with np.errstate(divide='ignore', invalid='ignore'):
-            s0 = -o[:, 2] / dz
+            s0 = (self.terrain.lowest_m - 0.01 - o[:, 2]) / dz
             s1 = (self.top_m - o[:, 2]) / dz
         if not panels_only:
-            ok = s0 > 0
-            t[ok] = s0[ok]
-            kind[ok] = KIND_GROUND
+            self._intersect_ground(o, d, t, kind)
         if n == 0:
             return Hits(t, np.zeros((0, 3)), kind, obj, row, x_m, w_m)
-        # EN bounding boxes of the rays between up = 0 and the tallest object, for culling
+        # EN bounding boxes of the rays between the lowest ground and the tallest object (culling)
         s0 = np.where(np.isfinite(s0), np.clip(s0, 0.0, 1e4), 0.0)
         s1 = np.where(np.isfinite(s1), np.clip(s1, 0.0, 1e4), 0.0)
         e0, e1 = o[:, 0] + s0 * d[:, 0], o[:, 0] + s1 * d[:, 0]
@@ -549,6 +517,31 @@ class Scene:
         hits.panel_bits = self._panel_bits(hits)
         return hits
 
+    def site_coords(self, points_en: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Site-frame coordinates (N,), (N,) of east/north points (N, 2+): along the rows and up
+        the slope, from the corner of block (0, 0); block borders (roads) are at multiples of
+        ``block_size_m``."""
+        p = np.asarray(points_en)[:, :2]
+        return p @ self._site_x - self._site_origin[0], p @ self._site_y - self._site_origin[1]
+
+    def _intersect_ground(self, o: np.ndarray, d: np.ndarray, t: np.ndarray,
+                          kind: np.ndarray) -> None:
+        """Downward rays meet the terrain: fixed-point iteration t = (h(p(t)) - o_z) / d_z, which
+        contracts by slope x tan(off-nadir) (< 0.05 here) per step."""
+        down = np.nonzero(d[:, 2] < -1e-9)[0]
+        if not len(down):
+            return
+        od = o if len(o) == 1 else o[down]
+        ox, oy, oz = od[:, 0], od[:, 1], od[:, 2]
+        dx, dy, inv_dz = d[down, 0], d[down, 1], 1.0 / d[down, 2]
+        tt = (self.mean_ground_height_m - oz) * inv_dz
+        if self.terrain.max_slope > 0:
+            for _ in range(4):  # contraction < 0.05 per step: 2 m -> 1e-5 m
+                tt = (self.terrain.height(ox + tt * dx, oy + tt * dy) - oz) * inv_dz
+        ok = tt > 0
+        t[down[ok]] = tt[ok]
+        kind[down[ok]] = KIND_GROUND
+
     @staticmethod
     def _intersect_array(arr: PvArray, o: np.ndarray, d: np.ndarray, sel: np.ndarray,
                          t: np.ndarray, kind: np.ndarray, obj: np.ndarray, row: np.ndarray,
@@ -565,7 +558,7 @@ class Scene:
         tilt = math.radians(g.tilt_deg)
         st, ct = math.sin(tilt), math.cos(tilt)
         h_lo = g.low_edge_height_m
-        h_hi = h_lo + g.slope_length_m * st
+        h_hi = h_lo + g.slope_length_m * st + float(arr.row_dz_m.max())
         pitch = g.row_pitch_m
         table_pitch = g.table_length_m + g.table_gap_m
         with np.errstate(divide='ignore', invalid='ignore'):
@@ -587,8 +580,9 @@ class Scene:
             k = k_all if idx is None else k_all[idx]
             dd = denom if idx is None else denom[idx]
             n0 = num0 if (idx is None or np.ndim(num0) == 0 or len(num0) == 1) else num0[idx]
+            dz_k = arr.row_dz_m[np.clip(k, 0, arr.n_rows - 1).astype(np.int64)]
             with np.errstate(divide='ignore', invalid='ignore'):
-                tk = (ct * h_lo - st * pitch * k + n0) / dd
+                tk = (ct * (h_lo + dz_k) - st * pitch * k + n0) / dd
             y0 = oy if (idx is None or len(oy) == 1) else oy[idx]
             x0 = ox if (idx is None or len(ox) == 1) else ox[idx]
             ddy = dy if idx is None else dy[idx]
@@ -620,8 +614,9 @@ class Scene:
         ax = np.array([math.cos(yaw), math.sin(yaw)])
         ay = np.array([-ax[1], ax[0]])
         rel = o[:, :2] - b.centre_en_m
-        lo = np.array([-b.half_size_m[0], -b.half_size_m[1], 0.0])
-        hi = np.array([b.half_size_m[0], b.half_size_m[1], b.height_m])
+        # walls reach a metre below the base so sloping ground never shows a gap under them
+        lo = np.array([-b.half_size_m[0], -b.half_size_m[1], b.base_m - 1.0])
+        hi = np.array([b.half_size_m[0], b.half_size_m[1], b.base_m + b.height_m])
         oo = np.stack([rel @ ax, rel @ ay, o[:, 2]], axis=1)
         dd = np.stack([d[:, :2] @ ax, d[:, :2] @ ay, d[:, 2]], axis=1)
         with np.errstate(divide='ignore', invalid='ignore'):
@@ -633,7 +628,7 @@ class Scene:
         idx = sel[ok]
         t[idx] = tmin[ok]
         # roof when the entry is through the top face
-        top = np.isclose(oo[ok, 2] + tmin[ok] * dd[ok, 2], b.height_m, atol=1e-6)
+        top = np.isclose(oo[ok, 2] + tmin[ok] * dd[ok, 2], b.base_m + b.height_m, atol=1e-6)
         kind[idx] = np.where(top, KIND_ROOF, KIND_WALL)
         obj[idx] = b.index
 
@@ -657,14 +652,14 @@ class Scene:
         pan = np.nonzero(hits.kind == KIND_PANEL)[0]
         if len(pan) == 0:
             return bits
-        table, col, up = self._module_index(hits, pan)
+        table, col, up = self.module_index(hits, pan)
         g_up = np.array([arr.geometry.modules_up for arr in self.arrays])[hits.obj[pan]]
         module = col * g_up + up
         bits[pan] = ((hits.row[pan].astype(np.int64) & 0xFFFF) << 20) \
             | ((table & 0xFFF) << 8) | (module & 0xFF)
         return bits
 
-    def _module_index(self, hits: Hits, pan: np.ndarray
+    def module_index(self, hits: Hits, pan: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Table, module column along the table and module up the slope of panel hits."""
         table = np.zeros(len(pan), dtype=np.int64)
@@ -683,150 +678,6 @@ class Scene:
                             g.modules_up - 1).astype(np.int64)
         return table, col, up
 
-    # ------------------------------------------------------------------------------------------
-    # Shading
-
-    def shade(self, hits: Hits, dirs: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
-        """Apparent temperature (N,) float32 deg C of the hits seen along ``dirs`` (N, 3); the
-        pixel footprint (N,) in metres sets how sub-pixel lines (frames, gaps, cells) blend."""
-        cfg = self.config
-        n = len(hits.t)
-        temp = np.full(n, cfg.soil_temperature_c, dtype=np.float32)
-        fp = np.maximum(np.asarray(footprint_m, dtype=np.float64).reshape(-1), 1e-3)
-        groups = {k: np.nonzero(hits.kind == k)[0] for k in
-                  (KIND_GROUND, KIND_PANEL, KIND_ROOF, KIND_WALL, KIND_TREE)}
-        if len(groups[KIND_GROUND]):
-            temp[groups[KIND_GROUND]] = self._shade_ground(hits.point[groups[KIND_GROUND]],
-                                                           fp[groups[KIND_GROUND]])
-        if len(groups[KIND_PANEL]):
-            temp[groups[KIND_PANEL]] = self._shade_panels(hits, groups[KIND_PANEL], dirs, fp)
-        for k in (KIND_ROOF, KIND_WALL):
-            idx = groups[k]
-            if len(idx):
-                metal = np.array([b.metal_roof for b in self.buildings])[hits.obj[idx]]
-                base = np.where(metal, cfg.metal_roof_temperature_c, cfg.roof_temperature_c) \
-                    if k == KIND_ROOF else np.full(len(idx), cfg.wall_temperature_c)
-                p = hits.point[idx]
-                temp[idx] = base + 1.2 * self._roof_tex.sample(p[:, 0] + p[:, 2], p[:, 1])[:, 0]
-                if k == KIND_ROOF:
-                    temp[idx] = np.where(self._in_shadow(p), base - 9.0, temp[idx])
-        idx = groups[KIND_TREE]
-        if len(idx):
-            p = hits.point[idx]
-            temp[idx] = cfg.tree_temperature_c + 1.5 * self._tree_tex.sample(
-                p[:, 0] + p[:, 2], p[:, 1] - p[:, 2])[:, 0]
-        return temp
-
-    def _in_shadow(self, points: np.ndarray) -> np.ndarray:
-        """True where the sun is hidden by a panel (ground and roofs)."""
-        origins = points + 1e-3 * self.sun_dir_enu
-        sh = self.intersect(origins, np.broadcast_to(self.sun_dir_enu, points.shape),
-                            panels_only=True)
-        return sh.kind == KIND_PANEL
-
-    def _shade_ground(self, p: np.ndarray, fp: np.ndarray) -> np.ndarray:
-        cfg = self.config
-        e, n = p[:, 0], p[:, 1]
-        tex = self._ground_tex.sample(e, n)
-        grass = np.clip((tex[:, 0] - 0.2) / 0.5 + 0.5, 0.0, 1.0)
-        soil_t = cfg.soil_temperature_c + 1.4 * tex[:, 1]
-        grass_t = cfg.grass_temperature_c + 1.8 * tex[:, 2]
-        temp = grass * grass_t + (1.0 - grass) * soil_t
-        # tracks and roads: bands on the block borders, in the site frame
-        sx = p[:, :2] @ self._site_x - self._site_origin[0]
-        sy = p[:, :2] @ self._site_y - self._site_origin[1]
-        bx, by = cfg.block_size_m
-        half = fp / 2.0
-        road_fx = np.zeros(len(p))
-        track_fx = np.zeros(len(p))
-        for coord, size in ((sx, bx), (sy, by)):
-            period = size * cfg.road_every_blocks
-            w = cfg.road_width_m
-            road_fx = np.maximum(road_fx, _box_coverage(coord + w / 2, half, 0.0, w, period))
-            w = cfg.track_width_m
-            track_fx = np.maximum(track_fx, _box_coverage(coord + w / 2, half, 0.0, w, size))
-        track_fx = np.maximum(track_fx - road_fx, 0.0)
-        road_t = cfg.road_temperature_c + 0.5 * tex[:, 3]
-        track_t = cfg.track_temperature_c + 1.0 * tex[:, 3]
-        temp = (1.0 - road_fx - track_fx) * temp + road_fx * road_t + track_fx * track_t
-        shadow = self._in_shadow(p)
-        temp = np.where(shadow, cfg.shadow_temperature_c + 0.6 * tex[:, 1], temp)
-        return temp.astype(np.float32)
-
-    def _shade_panels(self, hits: Hits, pan: np.ndarray, dirs: np.ndarray,
-                      fp: np.ndarray) -> np.ndarray:
-        cfg = self.config
-        table, col, up = self._module_index(hits, pan)
-        ai = hits.obj[pan]
-        rows = hits.row[pan]
-        out = np.empty(len(pan), dtype=np.float64)
-        for a in np.unique(ai):
-            m = ai == a
-            arr = self.arrays[a]
-            g = arr.geometry
-            # module-level randoms on the unique modules in view (a few hundred), then spread
-            mkey = (np.int64(a) << 36) | (rows[m].astype(np.int64) << 20) | (table[m] << 8) \
-                | (col[m] * g.modules_up + up[m])
-            uniq, inv = np.unique(mkey, return_inverse=True)
-            seed = np.int64(self.seed)
-
-            def rnd(salt: int, uniq=uniq, inv=inv, seed=seed) -> np.ndarray:
-                return hash_uniform(seed, uniq, np.int64(salt))[inv]
-
-            mod_t = arr.temperature_c + cfg.module_sigma_c * _gauss(rnd(1), rnd(2))
-            # position inside the module (metres): along the row u, up the slope v
-            tp = g.table_length_m + g.table_gap_m
-            u = hits.x_m[pan][m] - table[m] * tp - col[m] * (g.module_width_m + g.module_gap_m)
-            v = hits.w_m[pan][m] - up[m] * (g.module_length_m + g.module_gap_m)
-            half = fp[pan][m] / 2.0
-            cell_u = np.clip(np.floor(u / g.module_width_m * g.cells_across), 0,
-                             g.cells_across - 1)
-            cell_v = np.clip(np.floor(v / g.module_length_m * g.cells_along), 0,
-                             g.cells_along - 1)
-            ckey = (mkey << 12) | (cell_v * g.cells_across + cell_u).astype(np.int64)
-            cell_t = mod_t + cfg.cell_sigma_c * (hash_uniform(ckey ^ seed) - 0.5) * 3.46
-            hot = rnd(4) < cfg.hot_cell_probability
-            hot_cell = hot & (cell_u == np.floor(rnd(5) * g.cells_across)) \
-                & (cell_v == np.floor(rnd(6) * g.cells_along))
-            lo_c, hi_c = cfg.hot_cell_excess_c
-            cell_t = cell_t + hot_cell * (lo_c + (hi_c - lo_c) * rnd(7))
-            sub = rnd(8) < cfg.hot_substring_probability
-            in_sub = sub & (np.floor(cell_u / g.cells_across * 3) == np.floor(rnd(9) * 3))
-            lo_s, hi_s = cfg.hot_substring_excess_c
-            cell_t = cell_t + in_sub * (lo_s + (hi_s - lo_s) * rnd(10))
-            # warmer towards the top of the table (convection), cooler at oblique view (sky)
-            cell_t = cell_t + 1.5 * (hits.w_m[pan][m] / g.slope_length_m - 0.5)
-            mw, ml = g.module_width_m, g.module_length_m
-            pu, pv = mw + g.module_gap_m, ml + g.module_gap_m
-            fw = g.frame_width_m
-            gap_u = _box_coverage(u, half, mw, pu, pu)
-            gap_v = _box_coverage(v, half, ml, pv, pv)
-            fr_u = _box_coverage(u, half, 0.0, fw, pu) + _box_coverage(u, half, mw - fw, mw, pu)
-            fr_v = _box_coverage(v, half, 0.0, fw, pv) + _box_coverage(v, half, ml - fw, ml, pv)
-            line_w = 0.004
-            cl_u = _box_coverage(u + line_w / 2, half, 0.0, line_w, mw / g.cells_across)
-            cl_v = _box_coverage(v + line_w / 2, half, 0.0, line_w, ml / g.cells_along)
-            cells = np.clip(1.0 - gap_u - fr_u, 0, 1) * np.clip(1.0 - gap_v - fr_v, 0, 1)
-            gaps = 1.0 - np.clip(1.0 - gap_u, 0, 1) * np.clip(1.0 - gap_v, 0, 1)
-            frames = np.clip(1.0 - cells - gaps, 0.0, 1.0)
-            cell_t = cell_t - 2.5 * np.clip(cl_u + cl_v, 0.0, 1.0)
-            out[m] = cells * cell_t + frames * cfg.frame_temperature_c \
-                + gaps * cfg.shadow_temperature_c
-        # sky reflection: apparent temperature drops with the angle to the panel normal
-        normals = self._panel_normals(ai)
-        cos_v = np.abs(np.einsum('ij,ij->i', normals, np.asarray(dirs)[pan]))
-        out -= 6.0 * (1.0 - cos_v)
-        return out.astype(np.float32)
-
-    def _panel_normals(self, ai: np.ndarray) -> np.ndarray:
-        table = np.zeros((len(self.arrays), 3))
-        for arr in self.arrays:
-            _, y_ax = arr.axes
-            tilt = math.radians(arr.geometry.tilt_deg)
-            table[arr.index] = -math.sin(tilt) * y_ax + np.array([0.0, 0.0, math.cos(tilt)])
-        return table[ai]
-
-
 def _site_origin(config: SceneConfig, extent_en_m: tuple[float, ...]) -> tuple[float, float]:
     """Site-frame corner of block (0, 0), placed so that the extent's centre is that block's."""
     a = math.radians(config.row_azimuth_deg)
@@ -834,8 +685,3 @@ def _site_origin(config: SceneConfig, extent_en_m: tuple[float, ...]) -> tuple[f
     bx, by = config.block_size_m
     return (float(c @ [-math.cos(a), math.sin(a)]) - bx / 2,
             float(c @ [-math.sin(a), -math.cos(a)]) - by / 2)
-
-
-def _gauss(u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
-    """Standard normal samples from two uniforms (Box-Muller)."""
-    return np.sqrt(-2.0 * np.log(np.maximum(u1, 1e-12))) * np.cos(2.0 * math.pi * u2)

@@ -14,6 +14,7 @@ from pv_thermal_matcher.sim.scene import (
     SceneConfig,
     scene_preset,
 )
+from pv_thermal_matcher.sim.thermal import ThermalModel
 
 
 def _pixels(n, seed=0):
@@ -54,10 +55,14 @@ def test_panel_hits_lie_on_the_tilted_planes(dense_survey):
     arr = scene.arrays[int(hits.obj[pan][0])]
     g = arr.geometry
     tilt = math.radians(g.tilt_deg)
-    height = hits.point[pan][hits.obj[pan] == arr.index, 2] - arr.origin_enu_m[2]
-    lo, hi = g.low_edge_height_m, g.low_edge_height_m + g.slope_length_m * math.sin(tilt)
-    assert (height >= lo - 1e-9).all() and (height <= hi + 1e-9).all()
-    assert np.allclose(hits.point[hits.kind == KIND_GROUND, 2], 0.0)
+    mine = pan & (hits.obj == arr.index)
+    # each row stands on the terrain at its centre; the hit's height above it follows the slope
+    height = hits.point[mine, 2] - arr.origin_enu_m[2] - arr.row_dz_m[hits.row[mine]]
+    assert np.allclose(height, g.low_edge_height_m + hits.w_m[mine] * math.sin(tilt))
+    assert (hits.w_m[mine] >= 0).all() and (hits.w_m[mine] <= g.slope_length_m + 1e-9).all()
+    ground = hits.point[hits.kind == KIND_GROUND]
+    assert np.allclose(ground[:, 2], scene.terrain.height(ground[:, 0], ground[:, 1]), atol=1e-6)
+    assert abs(scene.mean_ground_height_m) < 1.0
 
 
 def test_scene_rebuilds_identically_from_config_and_seed(dense_survey):
@@ -70,7 +75,8 @@ def test_scene_rebuilds_identically_from_config_and_seed(dense_survey):
     h2 = again.intersect(pose.position_enu_m, dirs)
     assert np.array_equal(h1.surface_id, h2.surface_id)
     fp = h1.t / dense_survey.intrinsics.fx_px
-    assert np.array_equal(scene.shade(h1, dirs, fp), again.shade(h2, dirs, fp))
+    assert np.array_equal(ThermalModel(scene).shade(h1, dirs, fp),
+                          ThermalModel(again).shade(h2, dirs, fp))
 
 
 def test_dense_and_utility_rows_differ_in_spacing():
