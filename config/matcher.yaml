@@ -15,6 +15,10 @@ matcher_node:
     frontend.blocks.mono_threshold: 45.0
     # frontend.blocks.mixed_fraction_min (float; see PipelineConfig)
     frontend.blocks.mixed_fraction_min: 0.08
+    # frontend.blocks.pv_point_fraction_max (float; see PipelineConfig)
+    frontend.blocks.pv_point_fraction_max: 0.0
+    # frontend.blocks.point_panel_clearance_px (int; see PipelineConfig)
+    frontend.blocks.point_panel_clearance_px: 10
     # frontend.blocks.normalise_low_percent (float; see PipelineConfig)
     frontend.blocks.normalise_low_percent: 1.0
     # frontend.blocks.normalise_high_percent (float; see PipelineConfig)
@@ -37,6 +41,8 @@ matcher_node:
     frontend.points.edge_threshold: 10.0
     # frontend.points.scale (float; see PipelineConfig)
     frontend.points.scale: 1.0
+    # frontend.points.max_size_px (float; see PipelineConfig)
+    frontend.points.max_size_px: 0.0
     # images kept for matching (bounds memory); older are forgotten
     frontend.neighbours.window_images: 120
     # frontend.neighbours.max_neighbours (int; see PipelineConfig)
@@ -71,6 +77,12 @@ matcher_node:
     frontend.matching.relative_position_sigma_m: 0.5
     # frontend.matching.relative_attitude_sigma_deg (float; see PipelineConfig)
     frontend.matching.relative_attitude_sigma_deg: 1.0
+    # frontend.matching.refined_point_gate_px (float; see PipelineConfig)
+    frontend.matching.refined_point_gate_px: 4.0
+    # frontend.matching.min_line_ties_for_points (int; see PipelineConfig)
+    frontend.matching.min_line_ties_for_points: 12
+    # frontend.matching.pair_conflicts_min (int; see PipelineConfig)
+    frontend.matching.pair_conflicts_min: 5
     # paper's delta_1: longer/shorter - 1 above this -> rejected
     frontend.criteria.length_ratio_max: 0.1
     # paper's delta_2: ||k1| - |k2|| above this -> rejected
@@ -117,10 +129,12 @@ matcher_node:
     smoother.gnss_increment_sigma_up_m: 0.3
     # fixes farther apart share less of their error
     smoother.gnss_increment_max_gap_s: 10.0
+    # smoother.attitude_sigma_scale (float; see PipelineConfig)
+    smoother.attitude_sigma_scale: 20.0
     # floor of the attitude prior sigma
     smoother.attitude_sigma_min_deg: 0.2
-    # weak prior on each tie point: no rank-deficient 2-views
-    smoother.landmark_prior_sigma_m: 30.0
+    # smoother.landmark_prior_sigma_m (float; see PipelineConfig)
+    smoother.landmark_prior_sigma_m: 1000.0
     # largest ray angle of a track to triangulate it
     smoother.min_triangulation_angle_deg: 1.5
     # reprojection gate of a new tie point (aligned views)
@@ -135,8 +149,10 @@ matcher_node:
     smoother.resection_max_offset_m: 15.0
     # ... or rotated more than this from it
     smoother.resection_max_rotation_deg: 15.0
-    # newest images adjusted together with all their tie points
+    # newest images adjusted together with their tie points
     smoother.window_images: 3
+    # tie points of a window at most (bounds the update time)
+    smoother.window_max_tie_points: 900
     # LM iterations of a window
     smoother.window_max_iterations: 6
     # LM iterations of the global refinement
@@ -158,7 +174,7 @@ matcher_node:
     # both bracketing attitudes within this (10-50 Hz)
     sync.attitude_tolerance_s: 0.1
     # an image waits this long (newest stamp seen) for its GNSS/attitude
-    sync.max_wait_s: 2.0
+    sync.max_wait_s: 3.0
     # images waiting for their GNSS/attitude; the oldest is dropped
     sync.max_pending_images: 8
     # sigma from NavSatFix covariance when it is known
@@ -201,8 +217,10 @@ matcher_node:
     attitude_source: 'quaternion'
     # sensor_data (best effort) or reliable for the inputs
     sensor_qos: 'sensor_data'
-    # subscription history depth of the sensor topics
-    sensor_qos_depth: 50
+    # history depth of fix/attitude/camera_info (small messages)
+    sensor_qos_depth: 500
+    # history depth of the image subscription (~1 MB each)
+    image_qos_depth: 10
     # publisher history depth of the outputs (reliable)
     output_qos_depth: 10
     # frame_id of everything in local ENU

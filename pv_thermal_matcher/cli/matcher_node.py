@@ -12,6 +12,10 @@ def main(args: list[str] | None = None) -> int:
     from ..core.errors import ConfigError, PvThermalError
     from ..ros.node import MatcherNode
 
+    # The pipeline worker runs Python between its OpenCV/GTSAM calls; a shorter GIL switch
+    # interval (default 5 ms) lets the executor thread take the 20-50 Hz sensor messages in
+    # time, so their subscription queues do not lag behind each other.
+    sys.setswitchinterval(0.001)
     rclpy.init(args=args)
     try:
         node = MatcherNode()

@@ -305,7 +305,7 @@ class SyncConfig:
 
     gnss_tolerance_s: float = 0.5  # both bracketing fixes within this of the image (5-10 Hz GNSS)
     attitude_tolerance_s: float = 0.1  # both bracketing attitudes within this (10-50 Hz)
-    max_wait_s: float = 2.0  # an image waits this long (newest stamp seen) for its GNSS/attitude
+    max_wait_s: float = 3.0  # an image waits this long (newest stamp seen) for its GNSS/attitude
     max_pending_images: int = 8  # images waiting for their GNSS/attitude; the oldest is dropped
     use_fix_covariance: bool = True  # sigma from NavSatFix covariance when it is known
     position_sigma_m: float = 2.0  # one-sigma east/north when the covariance is unknown or unused

@@ -24,6 +24,7 @@ from typing import Any, BinaryIO
 import yaml
 
 from ..core.errors import BagError
+from ..core.geometry import EnuFrame
 from ..core.types import FrameResult, SurveyResult
 from .encode import DEFAULT_OUTPUT_TOPICS, Encoded, OutputEncoder, message_definition
 
@@ -165,6 +166,15 @@ class McapLog:
     def write_survey_result(self, survey: SurveyResult, *, log_time_ns: int) -> None:
         """Write the final tie points and trajectory after the global refinement."""
         self.write_encoded(self.encoder.encode_survey(survey, stamp_ns=log_time_ns))
+
+    def write_enu_origin(self, origin: EnuFrame) -> None:
+        """Record the map frame's WGS84 origin (metadata record ``enu_origin``), once known."""
+        with self._lock:
+            if self._writer is not None:
+                self._writer.add_metadata('enu_origin', {
+                    'frame': 'ENU', 'latitude_deg': repr(origin.latitude_deg),
+                    'longitude_deg': repr(origin.longitude_deg),
+                    'altitude_m': repr(origin.altitude_m), 'altitude_reference': 'WGS84'})
 
     def flush(self) -> None:
         """Close the chunk in progress and hand everything to the OS (survives SIGKILL)."""

@@ -59,6 +59,7 @@ class MatcherNode(Node):
         self._suppressed: collections.Counter[str] = collections.Counter()
         self._last_dropped = 0
         self._finished = False
+        self._origin_logged = False
 
         out_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=cfg.output_qos_depth,
                              reliability=ReliabilityPolicy.RELIABLE,
@@ -135,8 +136,12 @@ class MatcherNode(Node):
             reliability = ReliabilityPolicy.RELIABLE
         else:
             reliability = ReliabilityPolicy.BEST_EFFORT
+        # The small streams get a deep history: at 20-50 Hz they are what piles up first when
+        # the executor thread waits for the GIL, and a lost attitude sample drops an image.
         qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=cfg.sensor_qos_depth,
                          reliability=reliability, durability=DurabilityPolicy.VOLATILE)
+        image_qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=cfg.image_qos_depth,
+                               reliability=reliability, durability=DurabilityPolicy.VOLATILE)
         image_type = convert.image_typename(cfg.image_transport)
         image_topic = cfg.image_topic + ('/compressed' if cfg.image_transport == 'compressed'
                                          else '')
@@ -151,7 +156,8 @@ class MatcherNode(Node):
         self._subs = {}
         for kind, (topic, typename, callback) in inputs.items():
             self._subs[kind] = self.create_subscription(
-                convert.message_class(typename), topic, callback, qos, raw=True)
+                convert.message_class(typename), topic, callback,
+                image_qos if kind == 'image' else qos, raw=True)
 
     def _log_input(self, kind: str, data: bytes) -> None:
         if self._log is not None and self.settings.node.log_inputs:
@@ -239,6 +245,8 @@ class MatcherNode(Node):
                 kind = 'pipeline_error' if isinstance(exc, PvThermalError) else 'pipeline_bug'
                 self._throttled_error(kind, f'frame {item.frame.stamp_ns} ns failed: {exc!r}')
                 return
+            if not self._origin_logged:
+                self._log_origin()
             result.stats.queue_length = item.queue_length
             result.stats.dropped_frames = self._dropped_total()
             now = self.get_clock().now().nanoseconds
@@ -253,6 +261,18 @@ class MatcherNode(Node):
             self._errors['publish_error'] += 1
             self._throttled_error('publish_error', f'cannot publish frame outputs: {err!r}')
 
+    def _log_origin(self) -> None:
+        with self._lock:
+            origin = self._assembler.origin
+        if origin is None:
+            return
+        self._origin_logged = True
+        self.get_logger().info(f'{self.settings.node.map_frame} (ENU) origin: lat '
+                               f'{origin.latitude_deg:.8f} lon {origin.longitude_deg:.8f} '
+                               f'alt {origin.altitude_m:.3f} m (WGS84 ellipsoid)')
+        if self._log is not None:
+            self._log.write_enu_origin(origin)
+
     def _throttled_error(self, reason: str, text: str) -> None:
         now = time.monotonic()
         if now - self._last_warn.get(reason, -1e18) >= self.settings.node.warning_throttle_s:
@@ -264,6 +284,7 @@ class MatcherNode(Node):
         with self._lock:
             a = self._assembler
             drops = dict(a.drops)
+            origin = a.origin
             values: dict[str, Any] = {'images_received': a.images_in,
                                       'frames_assembled': a.frames_out,
                                       'frames_waiting_for_sync': a.pending}
@@ -275,6 +296,10 @@ class MatcherNode(Node):
             'latency_p50_ms': f'{np.percentile(lat, 50):.1f}' if lat.size else 'n/a',
             'latency_p95_ms': f'{np.percentile(lat, 95):.1f}' if lat.size else 'n/a',
         })
+        if origin is not None:
+            values['enu_origin_lat_lon_alt'] = (f'{origin.latitude_deg:.9f} '
+                                                f'{origin.longitude_deg:.9f} '
+                                                f'{origin.altitude_m:.3f}')
         values.update({f'dropped.{k}': v for k, v in sorted(drops.items())})
         values.update({f'errors.{k}': v for k, v in sorted(self._errors.items())})
         return values

@@ -30,7 +30,8 @@ class NodeConfig:
     attitude_topic: str = 'thermal/attitude'  # QuaternionStamped or Vector3Stamped (DJI)
     attitude_source: str = 'quaternion'  # quaternion (optical -> ENU) or dji_angles (deg)
     sensor_qos: str = 'sensor_data'  # sensor_data (best effort) or reliable for the inputs
-    sensor_qos_depth: int = 50  # subscription history depth of the sensor topics
+    sensor_qos_depth: int = 500  # history depth of fix/attitude/camera_info (small messages)
+    image_qos_depth: int = 10  # history depth of the image subscription (~1 MB each)
     output_qos_depth: int = 10  # publisher history depth of the outputs (reliable)
     map_frame: str = 'map'  # frame_id of everything in local ENU
     queue_size: int = 4  # frames waiting for the pipeline worker; the oldest is dropped when full
@@ -53,7 +54,8 @@ class NodeConfig:
         check_choice(self, 'attitude_source', ('quaternion', 'dji_angles'))
         check_choice(self, 'sensor_qos', ('sensor_data', 'reliable'))
         check_choice(self, 'mcap_compression', ('none', 'zstd'))
-        check_range(self, 'sensor_qos_depth', 1, 10000)
+        check_range(self, 'sensor_qos_depth', 1, 100000)
+        check_range(self, 'image_qos_depth', 1, 1000)
         check_range(self, 'output_qos_depth', 1, 10000)
         check_range(self, 'queue_size', 1, 1000)
         check_range(self, 'diagnostics_period_s', 0.0, 3600.0, low_open=True)

@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from pv_thermal_matcher.core.errors import BagError
-from pv_thermal_matcher.core.geometry import CameraPose, enu_from_optical_dji
+from pv_thermal_matcher.core.geometry import CameraPose, EnuFrame, enu_from_optical_dji
 from pv_thermal_matcher.core.types import (
     CameraEstimate,
     FrameResult,
@@ -60,6 +60,7 @@ def test_log_reads_back_with_rclpy_and_has_rosbag2_metadata(tmp_path):
     path = tmp_path / 'out.mcap'
     results = [make_frame_result(k) for k in range(1, 4)]
     with McapLog(path) as log:
+        log.write_enu_origin(EnuFrame(23.25, 113.27, 10.0))
         for r in results:
             log.write_frame_result(r)
         log.write_survey_result(SurveyResult(cameras=tuple(c for r in results for c in r.cameras),
@@ -124,6 +125,7 @@ def test_log_reads_back_with_rclpy_and_has_rosbag2_metadata(tmp_path):
     info = yaml.safe_load(meta['rosbag2']['serialized_metadata'])
     assert info['version'] == 9 and info['storage_identifier'] == 'mcap'
     assert info['message_count'] == len(msgs)
+    assert float(meta['enu_origin']['latitude_deg']) == 23.25
 
 
 def test_rosbags_reader_reads_the_log(tmp_path):
