@@ -165,12 +165,16 @@ class NeighbourConfig:
     max_neighbours: int = 6
     min_cross_strip: int = 2  # reserve this many slots for images of other strips
     strip_yaw_change_deg: float = 60.0  # heading change that starts a new strip
+    # With refined poses of earlier images, the new image's prior is corrected by the mean
+    # prior error of the most recent this many refined images.
+    bias_images: int = 5
 
     def __post_init__(self) -> None:
         check_range(self, 'window_images', 1, 100000)
         check_range(self, 'max_neighbours', 1, 1000)
         check_range(self, 'min_cross_strip', 0, 1000)
         check_range(self, 'strip_yaw_change_deg', 0.0, 180.0, low_open=True)
+        check_range(self, 'bias_images', 1, 1000)
 
 
 @dataclass(frozen=True)
@@ -200,6 +204,9 @@ class MatchConfig:
     # corners), on the ground plane, with this tighter gate, when at least this many ties agree.
     refined_point_gate_px: float = 4.0
     min_line_ties_for_points: int = 12
+    # A pair whose ties contradict the other pairs of the image at least this often (and more
+    # often than they confirm them) is misaligned by a repetition and dropped whole.
+    pair_conflicts_min: int = 5
 
     def __post_init__(self) -> None:
         check_range(self, 'search_radius_min_px', 0.0)
@@ -217,6 +224,7 @@ class MatchConfig:
         check_range(self, 'relative_attitude_sigma_deg', 0.0, 30.0, low_open=True)
         check_range(self, 'refined_point_gate_px', 0.5, 100.0)
         check_range(self, 'min_line_ties_for_points', 6, 100000)
+        check_range(self, 'pair_conflicts_min', 1, 100000)
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections import OrderedDict
+from collections import OrderedDict, defaultdict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
@@ -149,12 +149,27 @@ class Frontend:
     def _pose_of(self, stored: _Stored, refined: Mapping[int, CameraPose]) -> CameraPose:
         return refined.get(stored.stamp_ns, stored.prior.pose)
 
+    def _predicted_pose(self, prior: CameraPose, refined: Mapping[int, CameraPose]
+                        ) -> CameraPose:
+        """The new image's pose for prediction: its prior moved by the recent refined images'
+        prior error (GNSS offset, attitude bias: slow, so the neighbours' error is the new
+        image's too). Without refined poses, the prior itself."""
+        recent = [s for s in reversed(self._window.values()) if s.stamp_ns in refined]
+        recent = recent[:self._config.neighbours.bias_images]
+        if not recent:
+            return prior
+        offset = np.mean([refined[s.stamp_ns].position_enu_m - s.prior.pose.position_enu_m
+                          for s in recent], axis=0)
+        last = recent[0]
+        r_off = refined[last.stamp_ns].enu_from_optical @ last.prior.pose.enu_from_optical.T
+        return CameraPose(prior.position_enu_m + offset, r_off @ prior.enu_from_optical)
+
     def _process(self, frame: Frame, stats: FrameStats, ground_height_m: float,
                  refined: Mapping[int, CameraPose]) -> list[TrackObservation]:
         cfg = self._config
         gray, points, lines = self._extract(frame, stats)
-        pose_b = frame.prior.pose
-        strip_id, turn = self._strips.update(pose_b.yaw_deg())
+        pose_b = self._predicted_pose(frame.prior.pose, refined)
+        strip_id, turn = self._strips.update(frame.prior.pose.yaw_deg())
         stats.strip_end_turn = turn
         new = _Stored(int(frame.stamp_ns), frame.intrinsics, frame.prior, gray, points, lines,
                       strip_id, turn)
@@ -166,7 +181,7 @@ class Frontend:
                                               cfg.criteria)
         stats.rejected_footprint_overlap = rejected
         self._tracks.add_image(new.stamp_ns)
-        observations: list[TrackObservation] = []
+        pair_ties: list[tuple[_Stored, _Ties, NeighbourStats]] = []
         for choice in choices:
             old = self._window[choice.stamp_ns]
             nstats = NeighbourStats(choice.stamp_ns, choice.overlap, matched=True)
@@ -176,6 +191,13 @@ class Frontend:
                 ties = self._baseline_pair(old, new, stats, nstats)
             else:
                 ties = self._pair(old, new, pose_a, pose_b, ground_height_m, stats, nstats)
+            pair_ties.append((old, ties, nstats))
+        if cfg.mode != 'sift_baseline' and cfg.criteria.use_coordinate_difference:
+            t0 = self._clock()
+            pair_ties = self._consistent_pairs(pair_ties, stats)
+            stats.time_criteria_ms += self._ms(t0)
+        observations: list[TrackObservation] = []
+        for old, ties, _ in pair_ties:
             for ka, kb, ua, ub, kind in zip(ties.keys_a, ties.keys_b, ties.uv_a, ties.uv_b,
                                             ties.kinds):
                 observations.extend(self._tracks.link(old.stamp_ns, ka, tuple(ua), new.stamp_ns,
@@ -282,6 +304,56 @@ class Frontend:
             stats.rejected_coordinate_difference += int((~ok).sum())
             pairs = pairs[ok]
         return pairs
+
+    def _consistent_pairs(self, pair_ties: list, stats: FrameStats) -> list:
+        """Coordinate difference across pairs: drop a pair whose ties contradict the image's
+        other pairs.
+
+        A pair aligned one module or row off passes every per-pair test (its displacement is
+        consistent, its rays intersect), but its ties then claim existing tracks for the wrong
+        features of the new image: a stored feature's track is proposed for a different new
+        feature than another pair proposes, or the same new feature gets two tracks. A pair
+        with at least ``pair_conflicts_min`` such contradictions and more of them than
+        confirmations is rejected whole.
+        """
+        proposals = []
+        for old, ties, _ in pair_ties:
+            mine = []
+            for ka, kb in zip(ties.keys_a, ties.keys_b):
+                track = self._tracks.track_of(old.stamp_ns, ka)
+                if track is not None:
+                    mine.append((kb, track))
+            proposals.append(mine)
+        alive = set(range(len(pair_ties)))
+        floor = self._config.matching.pair_conflicts_min
+        # Remove the most contradicted pair first and count again: a misaligned pair
+        # contradicts every good pair, the good pairs contradict only it.
+        while True:
+            by_key: dict = defaultdict(lambda: defaultdict(set))
+            by_track: dict = defaultdict(lambda: defaultdict(set))
+            for p in alive:
+                for kb, track in proposals[p]:
+                    by_key[kb][track].add(p)
+                    by_track[track][kb].add(p)
+            worst, worst_margin = None, 0
+            for p in alive:
+                agree = conflict = 0
+                for kb, track in proposals[p]:
+                    if by_key[kb][track] - {p}:
+                        agree += 1
+                    if any(q - {p} for t, q in by_key[kb].items() if t != track) or any(
+                            q - {p} for k, q in by_track[track].items() if k != kb):
+                        conflict += 1
+                if conflict >= floor and conflict - agree > worst_margin:
+                    worst, worst_margin = p, conflict - agree
+            if worst is None:
+                break
+            alive.discard(worst)
+            _, ties, nstats = pair_ties[worst]
+            stats.rejected_coordinate_difference += len(ties.keys_b)
+            nstats.matched = False
+            nstats.accepted_line_matches = nstats.accepted_point_matches = 0
+        return [pair_ties[p] for p in sorted(alive)]
 
     def _band(self, ground_height_m: float) -> dict:
         cc = self._config.criteria

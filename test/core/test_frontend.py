@@ -1,0 +1,108 @@
+"""The front end on a tiny simulated survey and on bad input (never an exception)."""
+
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from pv_thermal_matcher.core.config import FrontendConfig
+from pv_thermal_matcher.core.frontend import Frontend
+from pv_thermal_matcher.core.types import Frame, TieKind
+from pv_thermal_matcher.io.exports import TieRow
+from pv_thermal_matcher.sim.evaluate import tie_point_metrics
+from pv_thermal_matcher.sim.flight import FlightConfig
+from pv_thermal_matcher.sim.survey import SurveyConfig, simulate
+
+
+@pytest.fixture(scope='module')
+def survey():
+    sv = simulate(SurveyConfig(layout='dense', seed=5,
+                               flight=FlightConfig(strips=2, images_per_strip=2, turn_images=0)))
+    return sv, [f.as_frame() for f in sv.frames()]
+
+
+def _run(frontend, sv, frames, refined=None):
+    outs = [frontend.process(f, ground_height_m=sv.mean_ground_height_m, refined_poses=refined)
+            for f in frames]
+    return outs, [o for out in outs for o in out.observations]
+
+
+def test_simulated_images_get_precise_line_and_point_tracks(survey):
+    sv, frames = survey
+    outs, obs = _run(Frontend(), sv, frames)
+    assert not any(o.stats.error for o in outs)
+    assert outs[0].stats.neighbours == [] and outs[0].observations == ()
+    assert len(obs) / len(frames) > 150  # 4 images: the first gets ties only from later ones
+    assert {o.kind for o in obs} >= {TieKind.LINE_START, TieKind.LINE_END}
+    metrics = tie_point_metrics(sv.truth, [TieRow(o.track_id, o.stamp_ns, o.u_px, o.v_px)
+                                           for o in obs])
+    assert metrics['pair_precision'] > 0.99
+    assert metrics['pairs_across_strips'] > 0
+    # Each (track, image) once; stats count the frame's own observations.
+    assert max(Counter((o.track_id, o.stamp_ns) for o in obs).values()) == 1
+    for out in outs:
+        assert out.stats.tie_observations == sum(o.stamp_ns == out.stamp_ns
+                                                 for o in out.observations)
+        assert out.stats.pv_blocks + out.stats.background_blocks == 6 * 7
+
+
+def test_refined_poses_are_used_for_earlier_images(survey):
+    sv, frames = survey
+    # The true poses: metres away from the GNSS priors (common offset), which the front end
+    # must absorb when it predicts the new image from its prior.
+    refined = {f.stamp_ns: sv.truth.pose(f.stamp_ns) for f in frames}
+    _, obs = _run(Frontend(), sv, frames, refined)
+    assert len(obs) / len(frames) > 150
+
+
+def test_sift_baseline_keeps_the_output_contract(survey):
+    sv, frames = survey
+    outs, obs = _run(Frontend(FrontendConfig(mode='sift_baseline')), sv, frames)
+    assert obs and {o.kind for o in obs} == {TieKind.POINT}
+    assert all(o.stats.lines_detected == 0 for o in outs)
+
+
+def test_forget_drops_an_image_from_the_window(survey):
+    sv, frames = survey
+    fe = Frontend()
+    fe.process(frames[0], ground_height_m=sv.mean_ground_height_m)
+    fe.forget(frames[0].stamp_ns)
+    out = fe.process(frames[1], ground_height_m=sv.mean_ground_height_m)
+    assert fe.window_stamps == (frames[1].stamp_ns,)
+    assert out.observations == () and out.stats.neighbours == []
+
+
+def _like(frame: Frame, image: np.ndarray, encoding: str, stamp_ns: int) -> Frame:
+    return Frame(stamp_ns, image, encoding, frame.intrinsics, frame.prior)
+
+
+@pytest.mark.parametrize(('image', 'encoding'), [
+    (np.zeros((512, 640, 3), np.uint8), 'rgb8'),  # blank
+    (np.full((512, 640), 33000, np.uint16), 'mono16'),  # uniform
+    (np.full((512, 640), 62.0, np.float32), '32FC1'),  # all PV temperature, no texture
+    (np.full((512, 640), np.nan, np.float32), '32FC1'),
+    (np.zeros((512, 640), np.float64), 'mono8'),  # malformed: wrong dtype
+    (np.zeros((3, 3), np.uint8), 'mono8'),  # malformed: too small
+])
+def test_bad_images_give_no_observations_and_never_raise(survey, image, encoding):
+    sv, frames = survey
+    fe = Frontend()
+    fe.process(frames[0], ground_height_m=sv.mean_ground_height_m)
+    out = fe.process(_like(frames[1], image, encoding, frames[1].stamp_ns),
+                     ground_height_m=sv.mean_ground_height_m)
+    assert out.observations == ()
+    assert out.stats.tie_observations == 0
+
+
+def test_striped_all_pv_and_no_pv_images_do_not_raise(survey):
+    sv, frames = survey
+    rng = np.random.default_rng(0)
+    no_pv = (rng.normal(30.0, 0.5, (512, 640))).astype(np.float32)
+    all_pv = np.full((512, 640), 60.0, np.float32)
+    all_pv[:, ::40] = 45.0  # module gaps only: pure repetition
+    fe = Frontend()
+    for i, img in enumerate((no_pv, all_pv, all_pv)):
+        out = fe.process(_like(frames[0], img, '32FC1', 1000 + i), ground_height_m=0.0)
+        assert out.stats.error == ''
+    # A frame whose prior looks at the horizon has no footprint, hence no neighbours.
+    assert out.stats.time_total_ms >= 0.0
