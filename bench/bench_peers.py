@@ -228,7 +228,8 @@ def gnss_row(truth: Path, survey_dir: Path, images: int) -> dict[str, object]:
 
 
 def bench_survey(name: str, out: Path, methods: Sequence[str], *, seed: int,
-                 colmap_max_runtime_s: int, reuse: bool, report: bool) -> list[dict]:
+                 colmap_max_runtime_s: int, reuse: bool, report: bool,
+                 fresh: Sequence[str] = ()) -> list[dict]:
     survey_dir = out / name
     survey_dir.mkdir(parents=True, exist_ok=True)
     bag, truth = simulate(name, survey_dir, seed, survey_dir / 'logs' / 'simulate.log')
@@ -237,7 +238,7 @@ def bench_survey(name: str, out: Path, methods: Sequence[str], *, seed: int,
     for method in methods:
         print(f'[{name}] {method} ...', flush=True)
         rows.append(run_method(method, bag, survey_dir, truth, images, colmap_max_runtime_s,
-                               reuse))
+                               reuse and method not in fresh))
         print(f'[{name}] {method}: {rows[-1]["s/image"]} s/image, {rows[-1]["peak MB"]} MB',
               flush=True)
     sim_args = ' '.join([*SURVEYS[name], '--seed', str(seed)])
@@ -268,6 +269,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help='COLMAP mapper time budget (default: none)')
     parser.add_argument('--reuse', action='store_true',
                         help='keep runs that already have measured.json (rescore only)')
+    parser.add_argument('--fresh', nargs='+', default=[], choices=METHODS,
+                        help='with --reuse: run these methods again anyway')
     parser.add_argument('--no-report', action='store_true', help='no HTML report')
     ns = parser.parse_args(argv)
     methods = list(ns.methods)
@@ -276,7 +279,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for name in ns.surveys:
         bench_survey(name, ns.output, methods, seed=ns.seed,
                      colmap_max_runtime_s=ns.colmap_max_runtime_s, reuse=ns.reuse,
-                     report=not ns.no_report)
+                     report=not ns.no_report, fresh=ns.fresh)
     return 0
 
 

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from pv_thermal_matcher.core.errors import PvThermalError
+from pv_thermal_matcher.core.errors import InputError, PvThermalError
 from pv_thermal_matcher.core.geometry import CameraIntrinsics, CameraPose, EnuFrame
 from pv_thermal_matcher.core.sync import FrameAssembler
 from pv_thermal_matcher.core.types import CameraEstimate, Frame, Observation
@@ -242,6 +242,21 @@ def _map_and_collect(database: Path, image_dir: Path, work_dir: Path, ids: dict[
                      mean_reprojection_error_px=reproj, similarity_scale=scale, timings_s=timings)
 
 
+def _prepare(frames: Iterable[Frame], work_dir: Path) -> tuple:
+    """A fresh database with the frames' images and pose priors: (database, image_dir, stamps,
+    priors, intrinsics of the first frame, stamp -> image_id, timings)."""
+    database, image_dir = work_dir / 'database.db', work_dir / 'images'
+    database.unlink(missing_ok=True)
+    t0 = time.perf_counter()
+    stamps, priors, intrinsics = _write_images(frames, image_dir)
+    if not stamps:
+        msg = 'no frames: nothing for COLMAP to reconstruct'
+        raise InputError(msg)
+    ids = _import(database, image_dir, stamps, intrinsics[stamps[0]], priors)
+    return (database, image_dir, stamps, priors, intrinsics[stamps[0]], ids,
+            {'import': time.perf_counter() - t0})
+
+
 def run_colmap(frames: Iterable[Frame], work_dir: str | Path,
                config: ColmapPeerConfig = ColmapPeerConfig()) -> ColmapRun:
     """COLMAP end to end on ``frames`` (its SIFT, spatial matching with priors, mapping).
@@ -250,14 +265,7 @@ def run_colmap(frames: Iterable[Frame], work_dir: str | Path,
     All frames must share one camera (the first frame's intrinsics are used).
     """
     work_dir = Path(work_dir)
-    database, image_dir = work_dir / 'database.db', work_dir / 'images'
-    database.unlink(missing_ok=True)
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    stamps, priors, intrinsics = _write_images(frames, image_dir)
-    ids = _import(database, image_dir, stamps, intrinsics[stamps[0]], priors)
-    timings['import'] = time.perf_counter() - t0
-
+    database, image_dir, stamps, priors, intrinsics, ids, timings = _prepare(frames, work_dir)
     t0 = time.perf_counter()
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = config.num_threads
@@ -265,7 +273,7 @@ def run_colmap(frames: Iterable[Frame], work_dir: str | Path,
     extraction.sift.max_num_features = config.max_num_features
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = 'PINHOLE'
-    reader.camera_params = _camera_params(intrinsics[stamps[0]])
+    reader.camera_params = _camera_params(intrinsics)
     pycolmap.extract_features(database, image_dir, [_name(s) for s in stamps],
                               pycolmap.CameraMode.SINGLE, reader, extraction,
                               pycolmap.Device.cpu)
@@ -297,12 +305,8 @@ def run_colmap_on_tracks(frames: Iterable[Frame], tracks: dict[int, list[Observa
     matched them itself (what ``colmap matches_importer`` does).
     """
     work_dir = Path(work_dir)
-    database, image_dir = work_dir / 'database.db', work_dir / 'images'
-    database.unlink(missing_ok=True)
-    timings: dict[str, float] = {}
+    database, image_dir, stamps, priors, _, ids, timings = _prepare(frames, work_dir)
     t0 = time.perf_counter()
-    stamps, priors, intrinsics = _write_images(frames, image_dir)
-    ids = _import(database, image_dir, stamps, intrinsics[stamps[0]], priors)
     # Keypoint index of each (track, image): one keypoint per observation.
     keypoints: dict[int, list[tuple[float, float]]] = {s: [] for s in stamps}
     index: dict[int, dict[int, int]] = {}
@@ -324,7 +328,7 @@ def run_colmap_on_tracks(frames: Iterable[Frame], tracks: dict[int, list[Observa
             db.write_keypoints(ids[stamp], np.asarray(kps, dtype=np.float32).reshape(-1, 2))
         for (id1, id2), matches in pair_matches.items():
             db.write_matches(id1, id2, np.asarray(matches, dtype=np.uint32))
-    timings['import'] = time.perf_counter() - t0
+    timings['import_tie_points'] = time.perf_counter() - t0
     t0 = time.perf_counter()
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = config.seed
