@@ -257,8 +257,9 @@ class SurveyBagWriter:
 
 
 def _compressed_format(encoding: str) -> str:
-    # image_transport's compressed format string: "<encoding>; jpeg compressed <colour order>"
-    return f'{encoding}; jpeg compressed {"rgb8" if encoding == "rgb8" else "mono8"}'
+    # image_transport's format string "<original encoding>; jpeg compressed <coded order>": colour
+    # JPEGs are coded from BGR (as cv_bridge / cv2.imencode do), grey ones as mono8
+    return f'{encoding}; jpeg compressed {"mono8" if encoding == "mono8" else "bgr8"}'
 
 
 def _encode_jpeg(image: np.ndarray, encoding: str, quality: int = 90) -> bytes:

@@ -111,8 +111,9 @@ def test_compressed_single_file_bag(survey, tmp_path):
     assert counts[TOPIC_IMAGE_COMPRESSED] == len(survey)
     assert bag_topics(path)[TOPIC_IMAGE_COMPRESSED] == COMPRESSED_IMAGE
     msg = next(m.message for m in iter_bag(path, topics=[TOPIC_IMAGE_COMPRESSED]))
+    assert msg.format == 'rgb8; jpeg compressed bgr8'  # image_transport's convention
     image, encoding = image_from_compressed_msg(msg)
-    assert image.shape == (512, 640, 3)
+    assert image.shape == (512, 640, 3) and encoding == 'rgb8'
     # the JPEG the renderer made is stored as it is: no second compression
     assert bytes(msg.data) == survey.frame(0).jpeg
     with pytest.raises(BagError, match='exists'):
