@@ -2,8 +2,9 @@
 
 :class:`GroundTruth` answers "what surface point does pixel (u, v) of image ``stamp_ns`` see?"
 (:meth:`GroundTruth.raycast`, NaN where the ray leaves the scene) and the surface it belongs to
-(:meth:`GroundTruth.surface_id`), and projects ENU points into any image. The evaluator and the
-matching engineers' tests use it to decide whether two observations are the same point.
+(:meth:`GroundTruth.surface_id`), projects ENU points into any image (``project``, ``visible``)
+and transfers pixels between images (``transfer``). The evaluator and the matching engineers'
+tests use it to decide whether two observations are the same point.
 
 On disk (beside the bag, ``<output>/truth/``, see :func:`save_truth` / :func:`load_truth`):
 
@@ -96,6 +97,14 @@ class GroundTruth:
             dist = np.linalg.norm(seen - pts[ok], axis=1)
             out[ok] = np.nan_to_num(dist, nan=np.inf) <= tolerance_m
         return out
+
+    def transfer(self, stamp_a: int, uv_a_px: np.ndarray, stamp_b: int) -> np.ndarray:
+        """Where pixels (N, 2) of image a appear in image b: (N, 2), NaN rows where the surface
+        point is outside image b or hidden there (the exact correspondence)."""
+        pts = self.raycast(stamp_a, uv_a_px)
+        uv_b, _ = self.project(stamp_b, pts)
+        uv_b[~self.visible(stamp_b, pts)] = np.nan
+        return uv_b
 
 
 def save_truth(directory: Path, truth: GroundTruth, *, seed: int, survey: dict | None = None,

@@ -45,6 +45,17 @@ def test_point_seen_in_two_images_is_the_same_surface_point(dense_survey):
             == truth.surface_id(b, uv_b)).all()
 
 
+def test_transfer_gives_the_exact_correspondence_or_nan(dense_survey):
+    truth = dense_survey.truth
+    a, b = truth.stamps_ns[0], truth.stamps_ns[4]  # a straight image and a turn image
+    uv = _pixels(500, 4)
+    moved = truth.transfer(a, uv, b)
+    ok = np.isfinite(moved).all(axis=1)
+    assert 0.05 < ok.mean() < 0.95  # partly outside image b
+    assert np.array_equal(ok, truth.visible(b, truth.raycast(a, uv)))
+    assert np.allclose(truth.raycast(b, moved[ok]), truth.raycast(a, uv[ok]))
+
+
 def test_panel_hits_lie_on_the_tilted_planes(dense_survey):
     scene = dense_survey.scene
     pose = dense_survey.true_poses[0]
