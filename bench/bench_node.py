@@ -72,6 +72,7 @@ def run_rate(bag: Path, image_rate: float, interval_s: float, domain: int,
     received: dict[int, float] = {}
     published: dict[int, float] = {}
     diags: list = []
+    spinner = None
     try:
         sub = Node('bench_subscriber', context=ctx)
         qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -126,6 +127,8 @@ def run_rate(bag: Path, image_rate: float, interval_s: float, domain: int,
             node.kill()
             node.wait(timeout=10)
         rclpy.try_shutdown(context=ctx)
+        if spinner is not None:
+            spinner.join(timeout=10)
     lat = np.array([received[s] - published[s] for s in published if s in received]) * 1e3
     t_last = max(received.values()) if received else t_sent
     return {

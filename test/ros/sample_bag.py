@@ -1,4 +1,4 @@
-"""A tiny simulated survey bag with bad messages mixed in, and the offline reference on it.
+"""A tiny simulated survey bag with bad messages mixed in, for the live node test.
 
 The bag (10 images, 2 strips of 4 plus turns, raw rgb8, ~10 MB) is written with io.bags like
 ``simulate_flight`` would, then copied message by message into a second ROS 2 MCAP with these
@@ -8,9 +8,6 @@ injected, each of which the node must count and survive:
 * an image whose ``step`` does not fit its data, and one with an unknown encoding;
 * a NavSatFix with NaN latitude, and one with STATUS_NO_FIX;
 * an extra image between two real ones whose attitude samples were removed (missing attitude).
-
-:func:`offline_results` runs the same core the bag processor runs (io.decode ->
-core.sync.FrameAssembler -> core.pipeline.Pipeline) over that bag: the live node must match it.
 """
 
 from __future__ import annotations
@@ -20,14 +17,9 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
-from pv_thermal_matcher.core.sync import FrameAssembler
-from pv_thermal_matcher.core.types import FrameResult
 from pv_thermal_matcher.io import decode, encode
 from pv_thermal_matcher.io.bags import (
     TOPIC_ATTITUDE,
-    TOPIC_CAMERA_INFO,
     TOPIC_GNSS,
     TOPIC_IMAGE,
     iter_bag,
@@ -106,52 +98,9 @@ def write_sample_bag(directory: Path, *, seed: int = 1) -> SampleBag:
     return SampleBag(out, tuple(stamps))
 
 
-def offline_results(path: Path) -> tuple[list[FrameResult], dict[str, int]]:
-    """The bag processor's composition on a bag: frame results and the assembler's drops."""
-    from pv_thermal_matcher.core.errors import InputError
-    from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
-
-    asm = FrameAssembler()
-    pipe = Pipeline(PipelineConfig())
-    results: list[FrameResult] = []
-    kinds = {TOPIC_IMAGE: 'image', TOPIC_GNSS: 'fix', TOPIC_ATTITUDE: 'attitude',
-             TOPIC_CAMERA_INFO: 'camera_info'}
-    for m in iter_bag(path):
-        kind = kinds[m.topic]
-        try:
-            if kind == 'image':
-                image, encoding = decode.image_from_msg(m.message)
-                frames = asm.add_image(_stamp(m.message), image, encoding,
-                                       decode.header_frame_id(m.message))
-            elif kind == 'fix':
-                frames = asm.add_fix(decode.gnss_fix_from_msg(m.message))
-            elif kind == 'attitude':
-                frames = asm.add_attitude(decode.attitude_from_quaternion_msg(m.message))
-            else:
-                intr = decode.intrinsics_from_camera_info_msg(m.message)
-                frames = [] if asm.has_camera_info and intr == asm.intrinsics \
-                    else asm.set_intrinsics(intr)
-        except InputError as exc:
-            asm.count_drop(_stamp(m.message), f'{kind}_invalid', str(exc))
-            continue
-        results += [pipe.process(f) for f in frames]
-    results += [pipe.process(f) for f in asm.flush()]
-    return results, dict(asm.drops)
-
-
 def tie_point_rows(tie_points) -> list[tuple]:
-    """Comparable rows of TiePoint messages or core TiePoints: id, kind, observations (float32
-    pixels, as on the wire) and position."""
-    rows = []
-    for tp in tie_points:
-        if hasattr(tp, 'track_id') and hasattr(tp, 'triangulated'):  # a message
-            obs = tuple((o.stamp.sec * S + o.stamp.nanosec, float(np.float32(o.u_px)),
-                         float(np.float32(o.v_px))) for o in tp.observations)
-            pos = (tp.position.x, tp.position.y, tp.position.z) if tp.triangulated else None
-        else:
-            obs = tuple((o.stamp_ns, float(np.float32(o.u_px)), float(np.float32(o.v_px)))
-                        for o in tp.observations)
-            p = tp.position_enu_m
-            pos = None if p is None or not np.isfinite(p).all() else tuple(float(v) for v in p)
-        rows.append((int(tp.track_id), int(tp.kind), obs, pos))
-    return rows
+    """Comparable rows of pv_thermal_msgs/TiePoint messages: id, kind, observations, position."""
+    return [(int(tp.track_id), int(tp.kind),
+             tuple((o.stamp.sec * S + o.stamp.nanosec, o.u_px, o.v_px) for o in tp.observations),
+             (tp.position.x, tp.position.y, tp.position.z) if tp.triangulated else None)
+            for tp in tie_points]

@@ -1,8 +1,9 @@
 """matcher_node live over loopback DDS: replay_bag -> matcher_node -> this test's subscriber.
 
 One live test on a tiny simulated bag with bad messages mixed in (see sample_bag.py): tie points
-arrive for every real image and equal the offline composition's (the bag processor's core) up to
-float32 pixel rounding on the wire; every bad message is a counted drop and the node keeps going;
+arrive for every real image and equal process_bag's per-image outputs on the same bag exactly
+(track ids, kinds, observation stamps, float32 pixels, positions); every bad message is a
+counted drop and the node keeps going;
 SIGKILL leaves an MCAP log whose complete chunks hold every published TiePointArray.
 """
 
@@ -27,6 +28,10 @@ PARAMS_FILE = Path(__file__).resolve().parents[2] / 'config' / 'matcher.yaml'
 DOMAIN_LIVE = 102
 DOMAIN_PARAMS = 103
 DOMAIN_SHUTDOWN = 104
+
+
+def _stamp(t) -> int:
+    return t.sec * 10**9 + t.nanosec
 
 
 def _spawn(module: str, args: list[str], domain: int, log: Path) -> subprocess.Popen:
@@ -55,9 +60,18 @@ def test_replayed_bag_gives_offline_tie_points_counts_bad_input_and_survives_sig
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rclpy.serialization import deserialize_message
 
-    expected, expected_drops = sample_bag.offline_results(bag.path)
-    assert expected_drops == sample_bag.EXPECTED_DROPS
-    assert [r.stamp_ns for r in expected] == list(bag.image_stamps_ns)
+    from pv_thermal_matcher.cli.process_bag import process_bag
+
+    # The reference: process_bag on the same bag (no refinement: the per-image outputs are what
+    # the node publishes).
+    offline = process_bag(bag.path, tmp_path / 'offline', refinement=False, progress=False)
+    assert offline['images'] == len(bag.image_stamps_ns)
+    offline_log, _ = read_mcap_log(tmp_path / 'offline' / 'tie_points.mcap')
+    expected = [deserialize_message(m.data, TiePointArray) for m in offline_log
+                if m.topic == 'matcher/tie_points']
+    expected_stats = [deserialize_message(m.data, FrameStats) for m in offline_log
+                      if m.topic == 'matcher/frame_stats']
+    assert [_stamp(a.image_stamp) for a in expected] == list(bag.image_stamps_ns)
 
     log_path = tmp_path / 'live.mcap'
     node = _spawn('pv_thermal_matcher.cli.matcher_node',
@@ -100,15 +114,14 @@ def test_replayed_bag_gives_offline_tie_points_counts_bad_input_and_survives_sig
         assert node.poll() is None  # survived every bad message
 
         # Tie points for every image, equal to the offline run.
-        assert [a.image_stamp.sec * 10**9 + a.image_stamp.nanosec for a in arrays] == \
-            [r.stamp_ns for r in expected]
+        assert [_stamp(a.image_stamp) for a in arrays] == list(bag.image_stamps_ns)
         for got, want in zip(arrays, expected, strict=True):
             assert got.header.frame_id == 'map'
             assert sample_bag.tie_point_rows(got.tie_points) == \
                 sample_bag.tie_point_rows(want.tie_points)
         assert sum(len(a.tie_points) for a in arrays) > 0
         assert [s.tie_observations for s in stats] == \
-            [r.stats.tie_observations for r in expected]
+            [s.tie_observations for s in expected_stats]
 
         # Every bad message a counted drop, in the diagnostics and in FrameStats.
         st = status()
