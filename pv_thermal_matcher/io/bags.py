@@ -10,6 +10,7 @@ Bag format (what users' bags look like and what the node reads), standard types 
                                     covariance ENU m^2 (DIAGONAL_KNOWN)
 ``/thermal/attitude``               geometry_msgs/msg/QuaternionStamped: rotates optical-frame
                                     vectors (x right, y down, z forward) into local ENU
+                                    (header frame_id ``enu``, the frame it is expressed in)
 =================================== ======================================================
 
 Header stamps are exposure / measurement times (integer ns). The log (receive) time of each
@@ -116,7 +117,7 @@ class SurveyBagWriter:
 
     def __init__(self, path: str | Path, *, compressed: bool = False, single_file: bool = False,
                  frame_id: str = 'thermal_optical', gnss_frame_id: str = 'gnss',
-                 reorder_window_ns: int = 2 * _NS) -> None:
+                 world_frame_id: str = 'enu', reorder_window_ns: int = 2 * _NS) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         self.path = Path(path)
@@ -127,6 +128,7 @@ class SurveyBagWriter:
         self.compressed = compressed
         self.frame_id = frame_id
         self.gnss_frame_id = gnss_frame_id
+        self.world_frame_id = world_frame_id
         self._store = _typestore()
         self._dir = self.path.with_name(self.path.stem + '.rosbag2-tmp') if single_file \
             else self.path
@@ -233,7 +235,7 @@ class SurveyBagWriter:
         t = self._store.types
         q = quaternion_xyzw_from_matrix(attitude.enu_from_optical)
         msg = t[QUATERNION_STAMPED](
-            header=self._header(attitude.stamp_ns, self.frame_id),
+            header=self._header(attitude.stamp_ns, self.world_frame_id),
             quaternion=t['geometry_msgs/msg/Quaternion'](x=q[0], y=q[1], z=q[2], w=q[3]))
         self._queue(TOPIC_ATTITUDE, attitude.stamp_ns, msg, QUATERNION_STAMPED)
 

@@ -78,7 +78,9 @@ def test_written_bag_reads_back_with_types_counts_and_stamps(survey, raw_bag):
     enu = survey.enu.enu_from_geodetic(fix.latitude_deg, fix.longitude_deg, fix.altitude_m)[0]
     assert np.allclose(enu, survey.sensors.gnss_enu_m[0], atol=1e-4)
     assert fix.position_covariance_m2 is not None
-    att = attitude_from_quaternion_msg(next(m.message for m in msgs if m.topic == TOPIC_ATTITUDE))
+    att_msg = next(m.message for m in msgs if m.topic == TOPIC_ATTITUDE)
+    assert att_msg.header.frame_id == 'enu' and first.header.frame_id == 'thermal_optical'
+    att = attitude_from_quaternion_msg(att_msg)
     assert np.allclose(att.enu_from_optical, survey.sensors.attitude_rot[0], atol=1e-9)
 
 
