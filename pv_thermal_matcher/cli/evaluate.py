@@ -27,6 +27,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument('--edge-radius-px', type=float, default=2.0,
                    help='depth-edge tolerance radius in pixels (default 2)')
     p.add_argument('--json', type=Path, default=None, metavar='FILE', help='write JSON here')
+    p.add_argument('--pairs-csv', type=Path, default=None, metavar='FILE',
+                   help='write every judged tie-point pair (error, correct) here')
     return p
 
 
@@ -48,7 +50,7 @@ def main(args: list[str] | None = None) -> int:
         return 2
     try:
         config = EvalConfig(tolerance_px=ns.tolerance_px, edge_radius_px=ns.edge_radius_px)
-        result = evaluate_run(ns.run, truth, bag=ns.bag, config=config)
+        result = evaluate_run(ns.run, truth, bag=ns.bag, config=config, pairs_csv=ns.pairs_csv)
     except PvThermalError as exc:
         print(f'evaluate: {exc}', file=sys.stderr)
         return 2

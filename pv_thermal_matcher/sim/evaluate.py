@@ -162,8 +162,12 @@ def _ratio(num: int, den: int) -> float:
 
 
 def tie_point_metrics(truth: GroundTruth, ties: Sequence[TieRow],
-                      config: EvalConfig | None = None) -> dict:
-    """Pair precision and counts of a tie-point export (see the module docstring)."""
+                      config: EvalConfig | None = None, *,
+                      pairs_csv: str | Path | None = None) -> dict:
+    """Pair precision and counts of a tie-point export (see the module docstring).
+
+    ``pairs_csv``: also write every judged pair (track_id, stamp_a_ns, u_a_px, v_a_px,
+    stamp_b_ns, u_b_px, v_b_px, error_px (inf: nothing within the tolerance), correct)."""
     config = config or EvalConfig()
     known = set(truth.poses)
     stamps, uv, track, pairs = _pairs(ties, known, config.max_track_observations)
@@ -174,11 +178,14 @@ def tie_point_metrics(truth: GroundTruth, ties: Sequence[TieRow],
         out.update(pair_precision=float('nan'), pairs_correct=0)
         return out
     correct = np.zeros(len(pairs), dtype=bool)
+    error = np.zeros(len(pairs))
     chunk = 50000
     for lo in range(0, len(pairs), chunk):
         pa, pb = pairs[lo:lo + chunk, 0], pairs[lo:lo + chunk, 1]
-        correct[lo:lo + chunk] = pair_correctness(truth, stamps[pa], uv[pa], stamps[pb], uv[pb],
-                                                  config)[0]
+        correct[lo:lo + chunk], error[lo:lo + chunk] = pair_correctness(
+            truth, stamps[pa], uv[pa], stamps[pb], uv[pb], config)
+    if pairs_csv is not None:
+        _write_pairs(pairs_csv, track, stamps, uv, pairs, error, correct)
     strip = np.array([truth.strips.get(int(s), 0) for s in stamps])
     sa, sb = strip[pairs[:, 0]], strip[pairs[:, 1]]
     turn = (sa < 0) | (sb < 0)
@@ -186,6 +193,13 @@ def tie_point_metrics(truth: GroundTruth, ties: Sequence[TieRow],
     across = ~turn & (sa != sb)
     bad_tracks = set(track[pairs[~correct, 0]].tolist())
     n_tracks = len(set(track.tolist()))
+    ids, counts = np.unique(track, return_counts=True)
+    length = dict(zip(ids.tolist(), counts.tolist(), strict=True))
+    pair_len = np.array([length[int(t)] for t in track[pairs[:, 0]]])
+    by_length = {}
+    for label, lo, hi in (('2', 2, 2), ('3-5', 3, 5), ('6+', 6, 1 << 30)):
+        sel = (pair_len >= lo) & (pair_len <= hi)
+        by_length[label] = _ratio(correct[sel].sum(), sel.sum())
     out.update(pairs_correct=int(correct.sum()), pair_precision=_ratio(correct.sum(), len(pairs)),
                pairs_within_strip=int(within.sum()),
                pair_precision_within_strip=_ratio(correct[within].sum(), within.sum()),
@@ -193,8 +207,23 @@ def tie_point_metrics(truth: GroundTruth, ties: Sequence[TieRow],
                pair_precision_across_strips=_ratio(correct[across].sum(), across.sum()),
                pairs_with_turn_image=int(turn.sum()),
                pair_precision_with_turn_image=_ratio(correct[turn].sum(), turn.sum()),
-               tracks_all_pairs_correct=_ratio(n_tracks - len(bad_tracks), n_tracks))
+               tracks_all_pairs_correct=_ratio(n_tracks - len(bad_tracks), n_tracks),
+               pair_precision_by_track_length=by_length)
     return out
+
+
+def _write_pairs(path: str | Path, track: np.ndarray, stamps: np.ndarray, uv: np.ndarray,
+                 pairs: np.ndarray, error: np.ndarray, correct: np.ndarray) -> None:
+    import csv
+
+    with open(path, 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(['track_id', 'stamp_a_ns', 'u_a_px', 'v_a_px', 'stamp_b_ns', 'u_b_px',
+                    'v_b_px', 'error_px', 'correct'])
+        for (a, b), e, c in zip(pairs, error, correct, strict=True):
+            w.writerow([int(track[a]), int(stamps[a]), f'{uv[a, 0]:.3f}', f'{uv[a, 1]:.3f}',
+                        int(stamps[b]), f'{uv[b, 0]:.3f}', f'{uv[b, 1]:.3f}', f'{e:.3f}',
+                        int(c)])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -308,7 +337,7 @@ def baseline_from_bag(truth: GroundTruth, bag: str | Path) -> tuple[list[int], l
 
 
 def evaluate_run(run_dir: str | Path, truth_dir: str | Path, *, bag: str | Path | None = None,
-                 config: EvalConfig | None = None) -> dict:
+                 config: EvalConfig | None = None, pairs_csv: str | Path | None = None) -> dict:
     """All metrics of a run directory against a truth directory (see the module docstring)."""
     run_dir, truth_dir = Path(run_dir), Path(truth_dir)
     truth = load_truth(truth_dir)
@@ -320,7 +349,8 @@ def evaluate_run(run_dir: str | Path, truth_dir: str | Path, *, bag: str | Path 
                                                                    truth.enu))
     tie_path = run_dir / 'tie_points.csv'
     if tie_path.is_file():
-        result['tie_points'] = tie_point_metrics(truth, read_tie_points_csv(tie_path), config)
+        result['tie_points'] = tie_point_metrics(truth, read_tie_points_csv(tie_path), config,
+                                                 pairs_csv=pairs_csv)
     if bag is not None:
         result['baseline'] = camera_errors(truth, *baseline_from_bag(truth, bag))
     elif (truth_dir / 'priors.csv').is_file():
@@ -351,6 +381,8 @@ def format_report(result: dict) -> str:
                     'tracks_all_pairs_correct', 'observations_unknown_stamp'):
             if key in tp:
                 lines.append(f'  {key:<32} {_f(tp[key])}')
+        for label, value in tp.get('pair_precision_by_track_length', {}).items():
+            lines.append(f'  {"pair_precision, tracks of " + label:<32} {_f(value)}')
     for name in ('cameras', 'baseline'):
         cam = result.get(name)
         if not cam:

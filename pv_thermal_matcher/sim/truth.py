@@ -14,11 +14,14 @@ On disk (beside the bag, ``<output>/truth/``, see :func:`save_truth` / :func:`lo
   ``east_m,north_m,up_m,strip`` (strip -1 = turn image).
 * ``priors.csv``: the export contract with the raw GNSS/attitude prior at every image stamp (the
   baseline the evaluator compares against).
-* ``scene.json``: ``format`` (``pv_thermal_truth/1``), ``seed``, ``scene`` (SceneConfig as a dict),
+* ``scene.json``: ``format`` (``pv_thermal_truth/2``), ``seed``, ``scene`` (SceneConfig as a dict),
   ``extent_en_m``, ``enu_origin`` (latitude_deg, longitude_deg, altitude_m),
   ``mean_ground_height_m``, ``intrinsics`` (width_px, height_px, fx_px, fy_px, cx_px, cy_px,
-  distortion) and ``survey`` (the SurveyConfig that made it, for the record). ``Scene.build(scene,
-  seed, extent_en_m)`` rebuilds the identical station.
+  distortion), ``survey`` (the SurveyConfig that made it, for the record) and
+  ``check_points_enu_m`` (the surface points a 5 x 5 pixel grid of the first image sees).
+  ``Scene.build(scene, seed, extent_en_m)`` rebuilds the identical station; :func:`load_truth`
+  recomputes the check points and refuses a scene that other simulator code rebuilds
+  differently.
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from ..core.geometry import CameraIntrinsics, CameraPose, EnuFrame
 from ..io.exports import camera_rows, read_cameras_csv, write_cameras_csv
 from .scene import KIND_NONE, Scene, SceneConfig
 
-TRUTH_FORMAT = 'pv_thermal_truth/1'
+TRUTH_FORMAT = 'pv_thermal_truth/2'
 #: Columns the truth cameras.csv adds to the export contract (exact ENU position, strip index).
 TRUTH_EXTRA_COLUMNS = ('east_m', 'north_m', 'up_m', 'strip')
 
@@ -138,6 +141,7 @@ def save_truth(directory: Path, truth: GroundTruth, *, seed: int, survey: dict |
                        'fy_px': k.fy_px, 'cx_px': k.cx_px, 'cy_px': k.cy_px,
                        'distortion': list(k.distortion)},
         'survey': survey or {},
+        'check_points_enu_m': _check_points(truth).round(4).tolist() if stamps else [],
     }
     (directory / 'scene.json').write_text(json.dumps(doc, indent=2) + '\n')
 
@@ -173,4 +177,20 @@ def load_truth(directory: Path) -> GroundTruth:
             msg = f'{directory / "cameras.csv"}: bad truth column ({exc})'
             raise InputError(msg) from exc
         poses[row.stamp_ns] = CameraPose(np.array(p), row.enu_from_optical)
-    return GroundTruth(scene, intrinsics, enu, poses, strips)
+    truth = GroundTruth(scene, intrinsics, enu, poses, strips)
+    expected = np.asarray(doc.get('check_points_enu_m', []), dtype=np.float64).reshape(-1, 3)
+    if poses and len(expected):
+        got = _check_points(truth)
+        if got.shape != expected.shape or np.nanmax(np.abs(got - expected)) > 2e-3:
+            msg = (f'{directory}: the rebuilt scene does not reproduce the stored check points '
+                   f'(truth written by a different simulator version?); regenerate the survey')
+            raise InputError(msg)
+    return truth
+
+
+def _check_points(truth: GroundTruth) -> np.ndarray:
+    """Surface points (25, 3) seen by a 5 x 5 pixel grid of the first image: stored in
+    scene.json and compared on load, so a scene rebuilt by other code is caught."""
+    k = truth.intrinsics
+    u, v = np.meshgrid(np.linspace(0, k.width_px - 1, 5), np.linspace(0, k.height_px - 1, 5))
+    return truth.raycast(truth.stamps_ns[0], np.stack([u.ravel(), v.ravel()], axis=1))

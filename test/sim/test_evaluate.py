@@ -51,8 +51,10 @@ def test_exact_correspondences_score_precision_one(dense_survey, truth_dir, tmp_
     write_cameras_csv(tmp_path / 'cameras.csv',
                       camera_rows(truth.stamps_ns, [truth.poses[s] for s in truth.stamps_ns],
                                   truth.enu))
-    result = evaluate_run(tmp_path, truth_dir)
+    result = evaluate_run(tmp_path, truth_dir, pairs_csv=tmp_path / 'pairs.csv')
     tp = result['tie_points']
+    assert len((tmp_path / 'pairs.csv').read_text().splitlines()) == len(pairs) + 1
+    assert tp['pair_precision_by_track_length']['2'] == 1.0
     assert tp['pairs'] == len(pairs) > 500
     assert tp['pair_precision'] == 1.0
     assert tp['images_with_tie_points'] == len(truth.poses)
@@ -125,3 +127,19 @@ def test_evaluate_cli_writes_json_and_a_table(dense_survey, truth_dir, tmp_path,
     doc = json.loads((tmp_path / 'eval.json').read_text())
     assert doc['cameras']['cameras'] == len(truth.poses)
     assert evaluate_main([str(tmp_path / 'nowhere'), '--truth', str(truth_dir)]) == 2
+
+
+def test_truth_rebuilt_differently_is_refused(truth_dir, tmp_path):
+    import shutil
+
+    from pv_thermal_matcher.core.errors import InputError
+    from pv_thermal_matcher.sim.truth import load_truth
+
+    assert len(load_truth(truth_dir).poses) > 0
+    bad = tmp_path / 'truth'
+    shutil.copytree(truth_dir, bad)
+    doc = json.loads((bad / 'scene.json').read_text())
+    doc['scene']['terrain_sigma_m'] = 0.0  # what older simulator code would rebuild
+    (bad / 'scene.json').write_text(json.dumps(doc))
+    with pytest.raises(InputError, match='check points'):
+        load_truth(bad)
