@@ -86,6 +86,10 @@ class CriteriaConfig:
     slope_difference_max: float = 0.2  # paper's delta_2: ||k1| - |k2|| above this -> rejected
     footprint_overlap_min: float = 0.5  # paper's delta_3 (50 %): pairs below are not matched
     reprojection_error_max_px: float = 3.0  # paper's delta_4: forward-intersection reprojection
+    # SIFT points (the paper's supplement) on soft thermal ground texture: blobs next to raised
+    # edges move with parallax and pass 3 px; measured on the rotated utility survey, point
+    # pairs went from 91 % to 100 % correct at 1.5 px with 80 % of them kept.
+    point_reprojection_error_max_px: float = 1.5
     post_adjustment_rmse_factor: float = 3.0  # paper 2.2.3: residual > 3 x RMSE -> rejected
     use_length: bool = True
     use_slope: bool = True
@@ -109,6 +113,7 @@ class CriteriaConfig:
         check_range(self, 'slope_difference_max', 0.0, low_open=True)
         check_range(self, 'footprint_overlap_min', 0.0, 1.0)
         check_range(self, 'reprojection_error_max_px', 0.0, low_open=True)
+        check_range(self, 'point_reprojection_error_max_px', 0.0, low_open=True)
         check_range(self, 'post_adjustment_rmse_factor', 1.0)
         check_range(self, 'coordinate_difference_sigmas', 0.5)
         check_range(self, 'coordinate_difference_floor_px', 0.0)
@@ -165,16 +170,17 @@ class NeighbourConfig:
     max_neighbours: int = 6
     min_cross_strip: int = 2  # reserve this many slots for images of other strips
     strip_yaw_change_deg: float = 60.0  # heading change that starts a new strip
-    # With refined poses of earlier images, the new image's prior is corrected by the mean
-    # prior error of the most recent this many refined images.
-    bias_images: int = 5
+    # When the refined poses of earlier images live in another datum than the GNSS (ground
+    # control, truth), the new image's prior is corrected by the mean prior error of the most
+    # recent this many refined images; 0 (default): the smoother's poses share the GNSS datum.
+    bias_images: int = 0
 
     def __post_init__(self) -> None:
         check_range(self, 'window_images', 1, 100000)
         check_range(self, 'max_neighbours', 1, 1000)
         check_range(self, 'min_cross_strip', 0, 1000)
         check_range(self, 'strip_yaw_change_deg', 0.0, 180.0, low_open=True)
-        check_range(self, 'bias_images', 1, 1000)
+        check_range(self, 'bias_images', 0, 1000)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,14 @@ from .blocks import classify_blocks, feature_image
 from .config import FrontendConfig
 from .geometry import CameraIntrinsics, CameraPose, apply_homography
 from .lines import LineFeatures, detect_lines
-from .matching import PairMatches, match_pair, match_points, predicted_mapping, prior_sigma_px
+from .matching import (
+    PairMatches,
+    align_image,
+    match_pair,
+    match_points,
+    predicted_mapping,
+    prior_sigma_px,
+)
 from .neighbours import StripTracker, predicted_footprint, select_neighbours
 from .points import PointFeatures, detect_points
 from .tracks import TrackBook, TrackObservation
@@ -52,7 +59,7 @@ class _Stored:
     stamp_ns: int
     intrinsics: CameraIntrinsics
     prior: PosePrior
-    gray: np.ndarray
+    small: np.ndarray  # matching.align_image of the feature image
     points: PointFeatures
     lines: LineFeatures
     strip_id: int
@@ -151,9 +158,12 @@ class Frontend:
 
     def _predicted_pose(self, prior: CameraPose, refined: Mapping[int, CameraPose]
                         ) -> CameraPose:
-        """The new image's pose for prediction: its prior moved by the recent refined images'
-        prior error (GNSS offset, attitude bias: slow, so the neighbours' error is the new
-        image's too). Without refined poses, the prior itself."""
+        """The new image's pose for prediction: with ``bias_images`` > 0, its prior moved by the
+        recent refined images' prior error (GNSS offset, attitude bias: slow, so the neighbours'
+        error is the new image's too), for refined poses in another datum than the GNSS (ground
+        control, truth). Otherwise the prior itself."""
+        if self._config.neighbours.bias_images == 0:
+            return prior
         recent = [s for s in reversed(self._window.values()) if s.stamp_ns in refined]
         recent = recent[:self._config.neighbours.bias_images]
         if not recent:
@@ -171,7 +181,8 @@ class Frontend:
         pose_b = self._predicted_pose(frame.prior.pose, refined)
         strip_id, turn = self._strips.update(frame.prior.pose.yaw_deg())
         stats.strip_end_turn = turn
-        new = _Stored(int(frame.stamp_ns), frame.intrinsics, frame.prior, gray, points, lines,
+        small = align_image(gray, cfg.matching.align_scale)
+        new = _Stored(int(frame.stamp_ns), frame.intrinsics, frame.prior, small, points, lines,
                       strip_id, turn)
         footprint = predicted_footprint(pose_b, frame.intrinsics, ground_height_m)
         candidates = [(s.stamp_ns, predicted_footprint(self._pose_of(s, refined), s.intrinsics,
@@ -215,7 +226,7 @@ class Frontend:
         mc = cfg.matching
         sigma = prior_sigma_px(pose_a, pose_b, new.intrinsics, ground_height_m,
                                mc.relative_position_sigma_m, mc.relative_attitude_sigma_deg)
-        m = match_pair(old.points, old.lines, old.gray, new.points, new.lines, new.gray,
+        m = match_pair(old.points, old.lines, old.small, new.points, new.lines, new.small,
                        pose_a=pose_a, pose_b=pose_b, intrinsics_a=old.intrinsics,
                        intrinsics_b=new.intrinsics, ground_height_m=ground_height_m,
                        sigma_px=sigma, config=cfg.matching)
@@ -250,14 +261,14 @@ class Frontend:
         uva_p, uvb_p = old.points.uv_px[pp[:, 0]], new.points.uv_px[pp[:, 1]]
         keep_p = np.ones(len(pp), bool)
         if cc.use_reprojection and len(pp):
+            band = self._band(ground_height_m, cc.point_reprojection_error_max_px)
             if pose_ref is not None and keep_l.sum() >= mc.min_line_ties_for_points:
                 keep_p = crit.reprojection_check(pose_a, pose_ref, old.intrinsics,
-                                                 new.intrinsics, uva_p, uvb_p,
-                                                 **self._band(ground_height_m))
+                                                 new.intrinsics, uva_p, uvb_p, **band)
             else:
                 keep_p, _ = crit.reprojection_ok(
                     pose_a, pose_b, old.intrinsics, new.intrinsics, uva_p, uvb_p,
-                    np.full(len(pp), ground_height_m), **self._band(ground_height_m))
+                    np.full(len(pp), ground_height_m), **band)
             stats.rejected_reprojection += int((~keep_p).sum())
         uv_a = np.vstack([uva_l, uva_p])
         uv_b = np.vstack([uvb_l, uvb_p])
@@ -355,9 +366,10 @@ class Frontend:
             nstats.accepted_line_matches = nstats.accepted_point_matches = 0
         return [pair_ties[p] for p in sorted(alive)]
 
-    def _band(self, ground_height_m: float) -> dict:
+    def _band(self, ground_height_m: float, error_max_px: float | None = None) -> dict:
         cc = self._config.criteria
-        return {'error_max_px': cc.reprojection_error_max_px, 'ground_height_m': ground_height_m,
+        error = cc.reprojection_error_max_px if error_max_px is None else error_max_px
+        return {'error_max_px': error, 'ground_height_m': ground_height_m,
                 'below_m': cc.height_below_ground_max_m, 'above_m': cc.height_above_ground_max_m}
 
     def _point_criteria(self, old: _Stored, new: _Stored, pairs: np.ndarray, h_ab: np.ndarray,

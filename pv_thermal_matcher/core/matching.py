@@ -190,19 +190,27 @@ def _tiled_correlation(warped: np.ndarray, valid: np.ndarray, b: np.ndarray, r: 
     return total / used if used else None
 
 
-def coarse_shift(gray_a: np.ndarray, gray_b: np.ndarray, h_ab: np.ndarray, radius_px: float,
+def align_image(gray: np.ndarray, scale: float) -> np.ndarray:
+    """The downsampled grey image (round(H * scale), round(W * scale)) uint8 the coarse
+    alignment works on; the window stores only this, not the full image."""
+    if scale == 1.0:
+        return gray
+    return cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+
+
+def coarse_shift(small_a: np.ndarray, small_b: np.ndarray, h_ab: np.ndarray, radius_px: float,
                  sigma_px: float, scale: float, tiles: int = 4) -> tuple[np.ndarray, float]:
     """Residual shift (2,) in full-resolution pixels that best aligns a warped by ``h_ab`` with b,
     and its normalised correlation; (0, nan) when the overlap has no texture.
 
-    gray_a, gray_b: (H, W) uint8 full-resolution images. The score is the correlation minus a
+    small_a, small_b: :func:`align_image` of the two images at ``scale``; ``h_ab`` maps
+    full-resolution pixels. The score is the correlation minus a
     weak Gaussian prior on the shift (sigma_px), so between near-equal repetition peaks the one
     the prior expects wins.
     """
     s = np.diag([scale, scale, 1.0])
     h_small = s @ h_ab @ np.linalg.inv(s)
-    a = cv2.resize(gray_a, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    b = cv2.resize(gray_b, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    a, b = small_a, small_b
     hb, wb = b.shape
     r = max(1, int(math.ceil(radius_px * scale)))
     warped = cv2.warpPerspective(a.astype(np.float32), h_small, (wb, hb), flags=cv2.INTER_LINEAR,
@@ -338,18 +346,21 @@ def refine_mapping(src: np.ndarray, dst: np.ndarray, h_init: np.ndarray,
     return h / h[2, 2]
 
 
-def match_pair(a_points: PointFeatures, a_lines: LineFeatures, a_gray: np.ndarray,
-               b_points: PointFeatures, b_lines: LineFeatures, b_gray: np.ndarray, *,
+def match_pair(a_points: PointFeatures, a_lines: LineFeatures, a_small: np.ndarray,
+               b_points: PointFeatures, b_lines: LineFeatures, b_small: np.ndarray, *,
                pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: CameraIntrinsics,
                intrinsics_b: CameraIntrinsics, ground_height_m: float, sigma_px: float,
                config: MatchConfig = MatchConfig()) -> PairMatches:
-    """Match a stored image a to the new image b guided by their poses (see module doc)."""
+    """Match a stored image a to the new image b guided by their poses (see module doc).
+
+    ``a_small`` / ``b_small``: :func:`align_image` of the two images at ``config.align_scale``.
+    """
     h0 = predicted_mapping(pose_a, pose_b, intrinsics_a, intrinsics_b,
                            ground_height_m + config.feature_height_m)
     if h0 is None:
         return PairMatches.empty()
     radius = min(config.search_radius_max_px, max(config.search_radius_min_px, 3.0 * sigma_px))
-    shift, score = coarse_shift(a_gray, b_gray, h0, radius, sigma_px, config.align_scale)
+    shift, score = coarse_shift(a_small, b_small, h0, radius, sigma_px, config.align_scale)
     h1 = _shifted(h0, shift)
     wide = 1.5 * config.gate_radius_px
     p1 = match_points(a_points, b_points, h1, wide, config)

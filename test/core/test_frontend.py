@@ -5,7 +5,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from pv_thermal_matcher.core.config import FrontendConfig
+from pv_thermal_matcher.core.config import FrontendConfig, NeighbourConfig
 from pv_thermal_matcher.core.frontend import Frontend
 from pv_thermal_matcher.core.types import Frame, TieKind
 from pv_thermal_matcher.io.exports import TieRow
@@ -51,7 +51,8 @@ def test_refined_poses_are_used_for_earlier_images(survey):
     # The true poses: metres away from the GNSS priors (common offset), which the front end
     # must absorb when it predicts the new image from its prior.
     refined = {f.stamp_ns: sv.truth.pose(f.stamp_ns) for f in frames}
-    _, obs = _run(Frontend(), sv, frames, refined)
+    config = FrontendConfig(neighbours=NeighbourConfig(bias_images=5))
+    _, obs = _run(Frontend(config), sv, frames, refined)
     assert len(obs) / len(frames) > 150
 
 

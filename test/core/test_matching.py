@@ -9,6 +9,7 @@ from pv_thermal_matcher.core.config import MatchConfig
 from pv_thermal_matcher.core.geometry import CameraIntrinsics, CameraPose, apply_homography
 from pv_thermal_matcher.core.lines import detect_lines
 from pv_thermal_matcher.core.matching import (
+    align_image,
     best_two,
     coarse_shift,
     hamming,
@@ -56,7 +57,8 @@ def test_coarse_shift_recovers_the_prior_error_on_a_repetitive_grid():
     a = panel_grid(seed=1)
     h = _h_true()
     b = warp(a, h)
-    shift, score = coarse_shift(a, b, _prior_error(h, 15.0, -9.0), 40.0, 20.0, 0.5)
+    shift, score = coarse_shift(align_image(a, 0.5), align_image(b, 0.5),
+                                _prior_error(h, 15.0, -9.0), 40.0, 20.0, 0.5)
     assert np.allclose(shift, [-15.0, 9.0], atol=2.0)
     assert score > 0.5
 
