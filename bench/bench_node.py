@@ -1,12 +1,12 @@
 """matcher_node throughput and latency, image in -> tie points out, over loopback DDS.
 
 For each image rate: a fresh matcher_node process (default parameters: best-effort sensor QoS,
-queue of 4, drop-oldest) receives the default simulated survey (54 images, 640x512 rgb8, GNSS
-5 Hz, attitude 20 Hz, camera_info) replayed from a bag at that image rate; this process
-publishes (BagReplayer, preloaded) and subscribes to the TiePointArray outputs. Latency is
-TiePointArray received minus image published (both monotonic clocks of this process), so it
-includes DDS both ways, decoding, waiting for the bracketing GNSS fix (sync) and the pipeline.
-An image counts as sustained when its tie points arrive; drops are the node's own counts.
+queue of 4, drop-oldest) receives the default simulated survey (54 images, 640x512 rgb8, GNSS 5 Hz,
+attitude 20 Hz, camera_info) that a replay_bag process plays at that image rate (preloaded).
+This process subscribes to the images and to the TiePointArray outputs: latency is tie points
+received minus image received (one monotonic clock), so it holds decoding, waiting for the
+bracketing GNSS fix (sync), the queue, the pipeline and the way back over DDS. An image counts
+as sustained when its tie points arrive; drops are the node's own counts.
 
     nice -n 10 .venv/bin/python bench/bench_node.py                 # rates 1 2 3 4 img/s
     nice -n 10 .venv/bin/python bench/bench_node.py --rates 1 2 --bag /tmp/survey.mcap
@@ -29,6 +29,7 @@ from pv_thermal_matcher.loopback import loopback_env
 
 DOMAIN_BASE = 150
 IMAGE_TOPIC = '/thermal/image_raw'
+IMAGE_TYPE = 'sensor_msgs/msg/Image'
 
 
 def make_bag(directory: Path) -> Path:
@@ -50,16 +51,16 @@ def image_interval_s(bag: Path) -> tuple[float, int]:
 
 
 def run_rate(bag: Path, image_rate: float, interval_s: float, domain: int,
-             log_dir: Path, sensor_qos: str = 'reliable') -> dict:
+             log_dir: Path, sensor_qos: str = 'sensor_data') -> dict:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from pv_thermal_msgs.msg import TiePointArray
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
 
     from pv_thermal_matcher.io import encode
     from pv_thermal_matcher.io.decode import header_stamp_ns
-    from pv_thermal_matcher.ros.replay import BagReplayer, ReplayOptions
 
     node_log = log_dir / f'node_{image_rate:g}.log'
     node = subprocess.Popen(
@@ -81,10 +82,18 @@ def run_rate(bag: Path, image_rate: float, interval_s: float, domain: int,
             received.setdefault(msg.image_stamp.sec * 10**9 + msg.image_stamp.nanosec,
                                 time.monotonic())
 
+        def on_image(data: bytes) -> None:
+            # Images as they reach subscribers (the node receives them at the same moment).
+            published.setdefault(header_stamp_ns(encode.deserialize(data, IMAGE_TYPE)),
+                                 time.monotonic())
+
+        sub.create_subscription(Image, IMAGE_TOPIC, on_image, QoSProfile(
+            depth=20, reliability=ReliabilityPolicy.RELIABLE), raw=True)
         sub.create_subscription(TiePointArray, 'matcher/tie_points', on_ties, qos)
         sub.create_subscription(DiagnosticArray, '/diagnostics', diags.append, qos)
         executor = rclpy.executors.SingleThreadedExecutor(context=ctx)
         executor.add_node(sub)
+
         def spin() -> None:
             try:
                 executor.spin()
@@ -98,18 +107,11 @@ def run_rate(bag: Path, image_rate: float, interval_s: float, domain: int,
             time.sleep(0.05)
         if not diags:
             raise RuntimeError(f'matcher_node did not come up: {node_log.read_text()}')
-        replayer = BagReplayer(bag, ReplayOptions(rate=image_rate * interval_s, preload=True,
-                                                  wait_for_subscribers_s=10),
-                               context=ctx, node_name='bench_replay')
-
-        def on_publish(m, t: float) -> None:
-            if m.topic == IMAGE_TOPIC:  # the first publication of a stamp (bags may repeat)
-                published.setdefault(header_stamp_ns(encode.deserialize(m.data, m.typename)), t)
-
-        replayer.on_publish = on_publish
-        replayer.prepare()
-        t_start = time.monotonic()
-        replayer.play(ctx.ok)
+        replay = subprocess.Popen(
+            [sys.executable, '-m', 'pv_thermal_matcher.cli.replay_bag', str(bag), '--rate',
+             f'{image_rate * interval_s:.6f}', '--preload', '--wait-for-subscribers', '10'],
+            env=loopback_env(domain), stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+        replay.wait()
         t_sent = time.monotonic()
         last_count, last_change = -1, time.monotonic()
         while len(received) < len(published) and time.monotonic() - last_change < 15:
@@ -118,7 +120,6 @@ def run_rate(bag: Path, image_rate: float, interval_s: float, domain: int,
             time.sleep(0.1)
         time.sleep(1.0)  # one more diagnostics period
         status = {kv.key: kv.value for kv in diags[-1].status[0].values}
-        replayer.destroy_node()
     finally:
         node.send_signal(signal.SIGINT)
         try:
@@ -131,6 +132,7 @@ def run_rate(bag: Path, image_rate: float, interval_s: float, domain: int,
             spinner.join(timeout=10)
     lat = np.array([received[s] - published[s] for s in published if s in received]) * 1e3
     t_last = max(received.values()) if received else t_sent
+    t_start = min(published.values()) if published else t_sent
     return {
         'rate': image_rate, 'sent': len(published), 'tied': len(lat),
         'dropped': int(status.get('dropped_total', 0)),
@@ -147,8 +149,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--bag', type=Path, help='survey bag (default: simulate the default one)')
     p.add_argument('--rates', type=float, nargs='+', default=[1.0, 2.0, 3.0, 4.0],
                    help='image rates to test, images/s')
-    p.add_argument('--sensor-qos', choices=('reliable', 'sensor_data'), default='reliable',
-                   help="the node's sensor_qos (default reliable; sensor_data lost images here)")
+    p.add_argument('--sensor-qos', choices=('reliable', 'sensor_data'), default='sensor_data',
+                   help="the node's sensor_qos parameter (default: the node's default)")
     p.add_argument('--log-dir', type=Path, help='keep the node logs (and the bag) here')
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix='bench_node_') as tmp:
