@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import resource
 import sys
 import time
@@ -122,7 +123,18 @@ def _median(values) -> float:
     return float(np.median(values)) if len(values) else float('nan')
 
 
+def _single_threaded() -> None:
+    """Re-run this script with numpy's BLAS at one thread: the issue's timings are single core,
+    and BLAS threads would do work that ``thread_time`` cannot see (it must be set before numpy
+    loads, hence the re-exec)."""
+    if os.environ.get('OPENBLAS_NUM_THREADS') != '1':
+        env = dict(os.environ, OPENBLAS_NUM_THREADS='1', OMP_NUM_THREADS='1', MKL_NUM_THREADS='1')
+        os.execve(sys.executable, [sys.executable, *sys.argv], env)
+
+
 def main(argv: list[str] | None = None) -> int:
+    if argv is None:
+        _single_threaded()
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--surveys', nargs='+', default=['default', 'utility'])
     parser.add_argument('--modes', nargs='+', default=['ours', 'sift'], choices=sorted(MODES))

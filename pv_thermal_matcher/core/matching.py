@@ -287,8 +287,9 @@ def match_lines(a: LineFeatures, b: LineFeatures, h_ab: np.ndarray, gate_px: flo
     da = np.where(ok[:, None], pa[:, 2:] - pa[:, :2], 0.0)
     la = np.maximum(np.hypot(da[:, 0], da[:, 1]), 1e-9)
     ua = da / la[:, None]
-    # Directed angle first (one matrix product), then exact tests on the surviving pairs only.
-    cos = ub @ ua.T
+    # Directed angle first, then exact tests on the surviving pairs only. Written out instead
+    # of ``ub @ ua.T``: BLAS would spread this small product over threads that busy-wait.
+    cos = ub[:, :1] * ua[:, 0] + ub[:, 1:] * ua[:, 1]
     jb, ia = np.nonzero((cos >= math.cos(math.radians(config.line_angle_gate_deg)))
                         & ok[None, :])
     mb = 0.5 * (sb[jb, :2] + sb[jb, 2:])
