@@ -4,15 +4,15 @@ every field against what the sender built."""
 from __future__ import annotations
 
 import math
-import signal
-import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import pytest
 
-from pv_thermal_matcher.loopback import loopback_env
+sys.path.insert(0, str(Path(__file__).parent))
+import rosproc  # noqa: E402 - the helper beside this file
 
 DOMAIN = 101
 
@@ -56,7 +56,7 @@ def test_tie_point_array_crosses_processes_intact():
     from pv_thermal_msgs.msg import TiePointArray
     from rclpy.node import Node
 
-    sender = subprocess.Popen([sys.executable, '-c', _SENDER], env=loopback_env(DOMAIN))
+    sender = rosproc.spawn(['-c', _SENDER], DOMAIN)
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=DOMAIN)
     try:
@@ -86,9 +86,4 @@ def test_tie_point_array_crosses_processes_intact():
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=ctx)
-        sender.send_signal(signal.SIGINT)
-        try:
-            sender.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            sender.kill()
-            sender.wait(timeout=10)
+        rosproc.stop(sender)

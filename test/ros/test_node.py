@@ -22,7 +22,8 @@ from pv_thermal_matcher.io.mcap_log import read_mcap_log
 from pv_thermal_matcher.loopback import loopback_env
 
 sys.path.insert(0, str(Path(__file__).parent))
-import sample_bag  # noqa: E402 - the helper beside this file
+import rosproc  # noqa: E402 - the helpers beside this file
+import sample_bag  # noqa: E402
 
 PARAMS_FILE = Path(__file__).resolve().parents[2] / 'config' / 'matcher.yaml'
 DOMAIN_LIVE = 102
@@ -35,14 +36,11 @@ def _stamp(t) -> int:
 
 
 def _spawn(module: str, args: list[str], domain: int, log: Path) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, '-m', module, *args], env=loopback_env(domain),
-                            stdout=log.open('w'), stderr=subprocess.STDOUT)
+    return rosproc.spawn(['-m', module, *args], domain, log)
 
 
 def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=10)
+    rosproc.stop(proc, signal.SIGKILL)
 
 
 @pytest.fixture(scope='module')

@@ -3,10 +3,9 @@ rate, loop and /clock."""
 
 from __future__ import annotations
 
-import signal
-import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,8 +13,10 @@ import pytest
 from pv_thermal_matcher.core.errors import BagError
 from pv_thermal_matcher.io import encode
 from pv_thermal_matcher.io.mcap_log import McapLog
-from pv_thermal_matcher.loopback import loopback_env
 from pv_thermal_matcher.ros.replay import ReplayOptions, iter_bag_raw
+
+sys.path.insert(0, str(Path(__file__).parent))
+import rosproc  # noqa: E402 - the helper beside this file
 
 DOMAIN = 105
 S = 1_000_000_000
@@ -77,11 +78,10 @@ def test_replay_selects_remaps_offsets_loops_and_publishes_clock(tmp_path):
         node.create_subscription(Clock, '/clock', clocks.append, 10)
         executor = rclpy.executors.SingleThreadedExecutor(context=ctx)
         executor.add_node(node)
-        proc = subprocess.Popen(
-            [sys.executable, '-m', 'pv_thermal_matcher.cli.replay_bag', str(bag), '--rate', '0.5',
+        proc = rosproc.spawn(
+            ['-m', 'pv_thermal_matcher.cli.replay_bag', str(bag), '--rate', '0.5',
              '--topics', '/gnss/fix', '--remap', '/gnss/fix:=/probe/fix', '--start-offset',
-             '0.25', '--loop', '--clock', '--wait-for-subscribers', '10'],
-            env=loopback_env(DOMAIN))
+             '0.25', '--loop', '--clock', '--wait-for-subscribers', '10'], DOMAIN)
         deadline = time.monotonic() + 40
         while len(fixes) < 10 and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
@@ -95,10 +95,5 @@ def test_replay_selects_remaps_offsets_loops_and_publishes_clock(tmp_path):
         assert clocks and all(c.clock.sec == T0 // S for c in clocks)
     finally:
         if proc is not None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=10)
+            rosproc.stop(proc)
         rclpy.try_shutdown(context=ctx)
