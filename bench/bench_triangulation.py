@@ -66,6 +66,7 @@ def run_one(images: int, ties: str, seed: int, outliers: float, points: int,
     out: dict = {'images': len(survey), 'ties': ties}
     out['gnss'] = _score([survey.prior(i).pose for i in range(len(survey))], truth)
     times: list[float] = []
+    cpu: list[float] = []  # CPU ms per update: the machine is shared, wall time is inflated
     t_start = time.perf_counter()
     if ties == 'synthetic':
         data = sim_survey_ties(survey, new_points_per_image=points, outlier_fraction=outliers,
@@ -75,7 +76,9 @@ def run_one(images: int, ties: str, seed: int, outliers: float, points: int,
         sm = Smoother(SmootherConfig(**{'pixel_sigma_px': 0.5, **smoother}))
         t_start = time.perf_counter()
         for im in data.images:
+            c0 = time.process_time()
             up = sm.add_image(im.stamp_ns, im.prior, data.intrinsics, im.observations)
+            cpu.append((time.process_time() - c0) * 1e3)
             times.append(up.time_ms)
     else:
         from pv_thermal_matcher.core.config import replace
@@ -96,11 +99,16 @@ def run_one(images: int, ties: str, seed: int, outliers: float, points: int,
     out['update_ms'] = {'p50': round(float(np.percentile(times, 50)), 1),
                         'p95': round(float(np.percentile(times, 95)), 1),
                         'max': round(float(np.max(times)), 1)}
+    if cpu:
+        out['update_cpu_ms'] = {'p50': round(float(np.percentile(cpu, 50)), 1),
+                                'p95': round(float(np.percentile(cpu, 95)), 1),
+                                'max': round(float(np.max(cpu)), 1)}
     out['incremental'] = _score([e.pose for e in est], truth)
     out['incremental']['aligned'] = sum(e.aligned for e in est)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     up = sm.refine()
     out['refine_s'] = round(time.perf_counter() - t0, 2)
+    out['refine_cpu_s'] = round(time.process_time() - c0, 2)
     est = sm.camera_estimates()
     out['refined'] = _score([e.pose for e in est], truth)
     out['refined']['aligned'] = sum(e.aligned for e in est)
@@ -109,9 +117,10 @@ def run_one(images: int, ties: str, seed: int, outliers: float, points: int,
     out['observations_total_used'] = [total, used]
     out['peak_rss_mb_before_batch'] = round(
         resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     sm.batch_adjust()
     out['batch_s'] = round(time.perf_counter() - t0, 2)
+    out['batch_cpu_s'] = round(time.process_time() - c0, 2)
     est = sm.camera_estimates()
     out['batch'] = _score([e.pose for e in est], truth)
     out['batch']['aligned'] = sum(e.aligned for e in est)
@@ -124,12 +133,14 @@ def _table(results: list[dict]) -> str:
             '| rot med/p95 deg | time |',
             '|---|---|---|---|---|---|---|---|---|']
     for r in results:
+        cpu = r.get('update_cpu_ms')
+        cpu_text = f" (CPU p50 {cpu['p50']} / p95 {cpu['p95']} ms)" if cpu else ''
         for stage, timing in (('gnss prior', ''),
                               ('incremental', f"update p50 {r['update_ms']['p50']} / p95 "
                                               f"{r['update_ms']['p95']} / max "
-                                              f"{r['update_ms']['max']} ms"),
-                              ('refined', f"{r['refine_s']} s"),
-                              ('batch LM', f"{r['batch_s']} s")):
+                                              f"{r['update_ms']['max']} ms{cpu_text}"),
+                              ('refined', f"{r['refine_s']} s (CPU {r['refine_cpu_s']} s)"),
+                              ('batch LM', f"{r['batch_s']} s (CPU {r['batch_cpu_s']} s)")):
             key = {'gnss prior': 'gnss', 'batch LM': 'batch'}.get(stage, stage)
             s = r[key]
             rows.append(f"| {r['images']} | {r['ties']} | {r['obs_per_image']} | {stage} | "

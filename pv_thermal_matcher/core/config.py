@@ -375,9 +375,15 @@ class SmootherConfig:
     cauchy_k_sigma: float = 2.0  # Cauchy kernel width in sigmas (held to 20 % outliers, platform)
     gnss_sigma_scale: float = 1.0  # times the fix's sigma; GNSS error is correlated: keep >= 1
     gnss_sigma_min_m: float = 0.5  # floor of the GNSS position sigma per axis
-    gnss_increment_sigma_m: float = 0.15  # difference of consecutive fixes, east/north
-    gnss_increment_sigma_up_m: float = 0.3  # ... and up (white noise x sqrt 2 + wander step)
+    # Difference of consecutive fixes (their offset and slow wander cancel): holds a window's
+    # scale and shape. Measured on the simulator: 0.1-0.3 m per step on strips, ~1 m at turns,
+    # hence a robust kernel and sigmas above the receivers' white noise.
+    gnss_increment_sigma_m: float = 0.4  # east/north
+    gnss_increment_sigma_up_m: float = 0.6  # up
     gnss_increment_max_gap_s: float = 10.0  # fixes farther apart share less of their error
+    # The global refinement has the whole block's tie points: the increments add little there and
+    # bent a 7-image block to a turn's GNSS error (0.10 m vs 0.03 m without them).
+    gnss_increments_in_refinement: bool = False
     # Attitude errors are correlated too (a bias of ~1 deg over minutes): at the prior's own
     # sigma, hundreds of images pin the block's orientation to that bias (measured on 118
     # images: 0.51 m absolute X error at 1x, 0.15 m at 20x, GNSS 0.11 m); tie points and the
@@ -429,6 +435,9 @@ class SmootherConfig:
         check_range(self, 'global_max_iterations', 0, 10000)
         check_range(self, 'min_aligned_observations', 1, 10000)
         check_range(self, 'post_adjustment_max_rounds', 0, 100)
+        if not isinstance(self.gnss_increments_in_refinement, bool):
+            msg = 'SmootherConfig.gnss_increments_in_refinement must be a bool'
+            raise ConfigError(msg)
         if not isinstance(self.global_refinement, bool):
             msg = f'SmootherConfig.global_refinement must be a bool, got {self.global_refinement}'
             raise ConfigError(msg)

@@ -449,7 +449,7 @@ class Smoother:
                 mine = mine[:share]
             chosen.update(mine)
         self._solve(free, sorted(chosen), up, wide=wide, max_iterations=cfg.window_max_iterations,
-                    resolve=False)
+                    resolve=False, increments=True)
 
     def refine(self) -> SmootherUpdate:
         """Global batch LM over every image and tie point, from the incremental solution, with
@@ -465,7 +465,7 @@ class Smoother:
         tids = sorted(tid for tid, t in self._tracks.items() if t.point is not None)
         free = sorted({ci for tid in tids for ci in self._tracks[tid].active_cams()})
         self._solve(free, tids, up, wide=False, max_iterations=self.config.global_max_iterations,
-                    resolve=True)
+                    resolve=True, increments=self.config.gnss_increments_in_refinement)
         up.time_ms = (time.perf_counter() - t0) * 1e3
         return up
 
@@ -486,11 +486,11 @@ class Smoother:
         tids = sorted(tid for tid, t in self._tracks.items() if t.point is not None)
         free = sorted({ci for tid in tids for ci in self._tracks[tid].active_cams()})
         self._solve(free, tids, up, wide=True, max_iterations=self.config.global_max_iterations,
-                    resolve=True)
+                    resolve=True, increments=self.config.gnss_increments_in_refinement)
         up.time_ms = (time.perf_counter() - t0) * 1e3
         return up
 
-    def _build(self, free: list[int], tids: list[int], *, wide: bool
+    def _build(self, free: list[int], tids: list[int], *, wide: bool, increments: bool
                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[tuple[int, int]]]:
         cfg = self.config
         graph = gtsam.NonlinearFactorGraph()
@@ -507,7 +507,8 @@ class Smoother:
                                        cfg.attitude_sigma_min_deg))
             graph.add(gtsam.PoseRotationPrior3D(X(ci), gtsam.Rot3(cam.prior.pose.enu_from_optical),
                                                 gtsam.noiseModel.Isotropic.Sigma(3, rot_sig)))
-        self._add_gnss_increments(graph, free, free_set)
+        if increments:
+            self._add_gnss_increments(graph, free, free_set)
         noise = self._pixel_noise_wide if wide else self._pixel_noise
         fixed: dict[int, gtsam.PinholeCameraCal3_S2] = {}
         used: list[tuple[int, int]] = []  # (track id, observation index) per projection
@@ -542,14 +543,17 @@ class Smoother:
         window (or a strip) has little else to hold them."""
         cfg = self.config
         gap_ns = cfg.gnss_increment_max_gap_s * 1e9
-        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(
+        # Huber: where the GNSS difference is off (seen at strip-end turns: a metre in one
+        # step) the tie points win instead of being bent to it.
+        huber = gtsam.noiseModel.mEstimator.Huber.Create(1.345)
+        noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(np.array(
             [cfg.gnss_increment_sigma_m, cfg.gnss_increment_sigma_m,
-             cfg.gnss_increment_sigma_up_m]))
+             cfg.gnss_increment_sigma_up_m])))
         # The between factor's translation is in image i's frame (x, y ~ horizontal, z ~ down
         # for a nadir camera); its rotation carries no information (sigma of 100 rad).
-        between_noise = gtsam.noiseModel.Diagonal.Sigmas(np.array(
-            [100.0, 100.0, 100.0, cfg.gnss_increment_sigma_m, cfg.gnss_increment_sigma_m,
-             cfg.gnss_increment_sigma_up_m]))
+        between_noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([100.0, 100.0, 100.0, cfg.gnss_increment_sigma_m,
+                      cfg.gnss_increment_sigma_m, cfg.gnss_increment_sigma_up_m])))
         for ci in free:
             for cj in (ci - 1, ci + 1):
                 if not 0 <= cj < len(self._cams):
@@ -574,11 +578,12 @@ class Smoother:
                                               noise))
 
     def _optimize(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
-                  max_iterations: int) -> tuple[gtsam.Values | None, list[tuple[int, int]]]:
+                  max_iterations: int, increments: bool
+                  ) -> tuple[gtsam.Values | None, list[tuple[int, int]]]:
         """LM on the window; variables GTSAM reports as indeterminant are dropped and retried."""
         free, tids = list(free), list(tids)
         for _ in range(8):
-            graph, values, used = self._build(free, tids, wide=wide)
+            graph, values, used = self._build(free, tids, wide=wide, increments=increments)
             if not used:
                 return None, []
             params = gtsam.LevenbergMarquardtParams()
@@ -603,11 +608,12 @@ class Smoother:
         return None, []
 
     def _solve(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
-               max_iterations: int, resolve: bool) -> None:
+               max_iterations: int, resolve: bool, increments: bool) -> None:
         """Optimise, write back, reject (paper 2.2.3) and, when ``resolve``, solve again without
         the rejected observations. A window does not re-solve: the Cauchy kernel has already
         discounted what is rejected, and the next window adjusts those tie points again."""
-        result, used = self._optimize(free, tids, up, wide=wide, max_iterations=max_iterations)
+        result, used = self._optimize(free, tids, up, wide=wide, max_iterations=max_iterations,
+                                      increments=increments)
         if result is None:
             self._update_aligned(free)
             return
@@ -615,7 +621,7 @@ class Smoother:
             # Graduated kernel: from the wide solution, again with the real one.
             self._write_back(result, free, used)
             result, used = self._optimize(free, tids, up, wide=False,
-                                          max_iterations=max_iterations)
+                                          max_iterations=max_iterations, increments=increments)
             if result is None:
                 self._update_aligned(free)
                 return
@@ -624,7 +630,7 @@ class Smoother:
         if rejected and resolve:
             # Tie points lost observations: solve once more without them (tie points updated).
             result, used = self._optimize(free, tids, up, wide=False,
-                                          max_iterations=max_iterations)
+                                          max_iterations=max_iterations, increments=increments)
             if result is not None:
                 self._write_back(result, free, used)
         self._update_aligned(free)

@@ -1,0 +1,102 @@
+"""The pipeline (frontend + smoother) on a tiny simulated survey with known truth."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pv_thermal_matcher.core.config import ConfigError, flatten, unflatten
+from pv_thermal_matcher.core.geometry import CameraPose
+from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
+from pv_thermal_matcher.core.types import Frame, PosePrior
+from pv_thermal_matcher.sim.evaluate import helmert
+from pv_thermal_matcher.sim.flight import FlightConfig
+from pv_thermal_matcher.sim.survey import SurveyConfig, simulate
+
+
+@pytest.fixture(scope='module')
+def survey():
+    return simulate(SurveyConfig(seed=5, flight=FlightConfig(strips=2, images_per_strip=3,
+                                                             turn_images=1)))
+
+
+@pytest.fixture(scope='module')
+def frames(survey):
+    return [f.as_frame() for f in survey.frames()]
+
+
+@pytest.fixture(scope='module')
+def processed(frames):
+    pipe = Pipeline()
+    results = []
+    for i, f in enumerate(frames):
+        results.append(pipe.process(f))
+        if i == 2:
+            # A bad frame in the middle: counted, the run goes on.
+            bad = dataclasses.replace(f, stamp_ns=f.stamp_ns + 1, prior=PosePrior(
+                CameraPose(np.array([np.nan, 0.0, 40.0]), np.eye(3)), np.ones(3), 1.0))
+            results.append(pipe.process(bad))
+    return pipe, results, pipe.finish()
+
+
+def test_pipeline_aligns_every_image_and_keeps_the_block_shape(processed, survey):
+    pipe, results, final = processed
+    assert all(c.aligned for c in final.cameras)
+    assert len(final.cameras) == len(survey)
+    est = np.array([c.pose.position_enu_m for c in final.cameras])
+    true = np.array([p.position_enu_m for p in survey.true_poses])
+    s, r, t = helmert(est, true)
+    err = (s * (r @ est.T)).T + t - true
+    assert np.all(np.sqrt((err ** 2).mean(0)) < 0.1)
+    prior = np.array([survey.prior(i).pose.position_enu_m for i in range(len(survey))])
+    # Absolute error no worse than the raw GNSS (the tie points cannot see its offset).
+    assert np.sqrt(((est - true) ** 2).mean()) < np.sqrt(((prior - true) ** 2).mean()) + 0.1
+    assert sum(len(tp.observations) for tp in final.tie_points) > 100 * len(survey)
+
+
+def test_per_frame_results_carry_stats_tie_points_and_changed_cameras(processed):
+    _, results, final = processed
+    good = [r for r in results if not r.stats.error]
+    assert all(r.stats.time_total_ms >= r.stats.time_smoother_ms > 0 for r in good[1:])
+    assert all(r.tie_points and r.cameras for r in good[1:])
+    assert any(r.stamp_ns == c.stamp_ns for r in good[1:] for c in r.cameras)
+    assert len(final.frame_stats) == len(results)
+
+
+def test_a_bad_frame_is_counted_never_raised(processed):
+    pipe, results, _ = processed
+    bad = [r for r in results if r.stats.error]
+    assert len(bad) == 1 and 'not finite' in bad[0].stats.error
+    assert pipe.errors == 1
+    assert bad[0].tie_points == () and bad[0].cameras == ()
+
+
+def test_a_repeated_frame_is_an_error_in_its_stats(frames):
+    pipe = Pipeline()
+    pipe.process(frames[0])
+    again = pipe.process(frames[0])
+    assert 'already processed' in again.stats.error
+    assert pipe.errors == 1
+
+
+def test_ground_height_starts_from_the_flight_height_and_follows_the_tie_points(processed,
+                                                                                  survey):
+    pipe, _, _ = processed
+    # The estimate lives in the frame of the priors (it carries the GNSS height offset) and
+    # follows the surfaces the tie points lie on (ground and panels up to ~2.5 m).
+    offset = np.mean([survey.prior(i).pose.position_enu_m[2] - p.position_enu_m[2]
+                      for i, p in enumerate(survey.true_poses)])
+    assert -0.5 < pipe.ground_height_m - (survey.mean_ground_height_m + offset) < 3.0
+    fresh = Pipeline(PipelineConfig(flight_height_m=35.0))
+    frame: Frame = survey.frame(0).as_frame()
+    fresh.process(frame)
+    assert fresh.ground_height_m == pytest.approx(frame.prior.pose.position_enu_m[2] - 35.0)
+
+
+def test_pipeline_config_flattens_to_parameter_names_and_back():
+    flat = flatten(PipelineConfig())
+    assert 'smoother.window_images' in flat and 'frontend.criteria.length_ratio_max' in flat
+    cfg = unflatten(PipelineConfig, {'smoother.window_images': 2, 'flight_height_m': 60})
+    assert cfg.smoother.window_images == 2 and cfg.flight_height_m == 60.0
+    with pytest.raises(ConfigError, match='flight_height_m'):
+        PipelineConfig(flight_height_m=-1.0)
