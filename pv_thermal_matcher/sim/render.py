@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from ..core.config import check_choice, check_range
+from ..core.errors import ConfigError
 from ..core.geometry import CameraIntrinsics, CameraPose
 from .scene import Scene
 from .thermal import ThermalModel
@@ -55,6 +56,7 @@ class RenderConfig:
     agc_jitter: float = 0.04  # random change of the AGC range per image (fraction of the span)
     agc_min_span_c: float = 6.0
     agc_headroom: float = 0.14  # the high percentile maps below white; hot spots saturate
+    agc_floor: float = 0.08  # the low percentile maps above black: cold shadows stay dark blue
     jpeg_quality: int = 88  # 0 disables the JPEG round trip of 8-bit palettes
 
     def __post_init__(self) -> None:
@@ -70,6 +72,10 @@ class RenderConfig:
         check_range(self, 'agc_jitter', 0.0, 0.5)
         check_range(self, 'agc_min_span_c', 0.1, 200.0)
         check_range(self, 'agc_headroom', 0.0, 0.9)
+        check_range(self, 'agc_floor', 0.0, 0.5)
+        if self.agc_floor + self.agc_headroom >= 0.9:
+            msg = 'RenderConfig.agc_floor + agc_headroom must leave at least 10 % of the levels'
+            raise ConfigError(msg)
         check_range(self, 'jpeg_quality', 0, 100)
 
     @property
@@ -183,5 +189,5 @@ class Renderer:
         span = max(float(hi - lo), cfg.agc_min_span_c)
         lo = float(lo) + cfg.agc_jitter * span * rng.standard_normal()
         span *= 1.0 + cfg.agc_jitter * rng.standard_normal()
-        scale = 255.0 * (1.0 - cfg.agc_headroom) / max(span, 1e-3)
-        return np.clip((img - lo) * scale, 0, 255).astype(np.uint8)
+        scale = 255.0 * (1.0 - cfg.agc_headroom - cfg.agc_floor) / max(span, 1e-3)
+        return np.clip((img - lo) * scale + 255.0 * cfg.agc_floor, 0, 255).astype(np.uint8)
