@@ -51,6 +51,8 @@ matcher_node:
     frontend.neighbours.min_cross_strip: 2
     # heading change that starts a new strip
     frontend.neighbours.strip_yaw_change_deg: 60.0
+    # frontend.neighbours.bias_images (int; see PipelineConfig)
+    frontend.neighbours.bias_images: 0
     # frontend.matching.search_radius_min_px (float; see PipelineConfig)
     frontend.matching.search_radius_min_px: 24.0
     # frontend.matching.search_radius_max_px (float; see PipelineConfig)
@@ -91,6 +93,8 @@ matcher_node:
     frontend.criteria.footprint_overlap_min: 0.5
     # paper's delta_4: forward-intersection reprojection
     frontend.criteria.reprojection_error_max_px: 3.0
+    # frontend.criteria.point_reprojection_error_max_px (float; see PipelineConfig)
+    frontend.criteria.point_reprojection_error_max_px: 1.5
     # paper 2.2.3: residual > 3 x RMSE -> rejected
     frontend.criteria.post_adjustment_rmse_factor: 3.0
     # frontend.criteria.use_length (bool; see PipelineConfig)
@@ -101,6 +105,8 @@ matcher_node:
     frontend.criteria.use_coordinate_difference: true
     # frontend.criteria.use_reprojection (bool; see PipelineConfig)
     frontend.criteria.use_reprojection: true
+    # frontend.criteria.refine_pose (bool; see PipelineConfig)
+    frontend.criteria.refine_pose: true
     # frontend.criteria.coordinate_difference_sigmas (float; see PipelineConfig)
     frontend.criteria.coordinate_difference_sigmas: 3.0
     # frontend.criteria.coordinate_difference_floor_px (float; see PipelineConfig)
@@ -123,12 +129,14 @@ matcher_node:
     smoother.gnss_sigma_scale: 1.0
     # floor of the GNSS position sigma per axis
     smoother.gnss_sigma_min_m: 0.5
-    # difference of consecutive fixes, east/north
-    smoother.gnss_increment_sigma_m: 0.15
-    # ... and up (white noise x sqrt 2 + wander step)
-    smoother.gnss_increment_sigma_up_m: 0.3
+    # east/north
+    smoother.gnss_increment_sigma_m: 0.4
+    # up
+    smoother.gnss_increment_sigma_up_m: 0.6
     # fixes farther apart share less of their error
     smoother.gnss_increment_max_gap_s: 10.0
+    # smoother.gnss_increments_in_refinement (bool; see PipelineConfig)
+    smoother.gnss_increments_in_refinement: false
     # smoother.attitude_sigma_scale (float; see PipelineConfig)
     smoother.attitude_sigma_scale: 20.0
     # floor of the attitude prior sigma
@@ -235,6 +243,8 @@ matcher_node:
     mcap_compression: 'none'
     # trajectory (Path) and tie-point cloud of the whole survey
     publish_cumulative: true
+    # the cumulative cloud with every n-th frame (it grows)
+    cloud_interval_frames: 10
     # run the global refinement and publish/log it at shutdown
     finish_on_shutdown: true
     # period of the diagnostic_msgs status

@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import struct
 import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
@@ -228,6 +229,96 @@ def diagnostic_array_msg(stamp_ns: int, *, name: str, hardware_id: str, level: i
     return _t(DIAGNOSTIC_ARRAY)(header=header_msg(stamp_ns, ''), status=[status])
 
 
+# ----------------------------------------------------------------------------------------------
+# Direct CDR writers for the per-frame hot path. Building one rosbags object per tie point and
+# observation cost ~100-400 ms per image at 1500 tie points; these write the same bytes
+# (tested byte for byte against the typestore's serializer) in a few milliseconds. CDR (XCDR1,
+# little endian): primitives aligned to their size relative to the payload after the 4-byte
+# encapsulation header; strings as uint32 length (with NUL) + bytes + NUL.
+
+_TIE_POINT_HEAD = struct.Struct('<QBB6xdddfI')  # track_id .. observation count, 48 bytes
+_OBSERVATION = 'iIff'  # stamp (sec, nanosec), u_px, v_px: 16 bytes, 4-aligned
+_POSE = struct.Struct('<7d')
+
+
+class _Cdr:
+    def __init__(self) -> None:
+        self.buf = bytearray(b'\x00\x01\x00\x00')
+
+    def align(self, n: int) -> None:
+        pad = -(len(self.buf) - 4) % n
+        if pad:
+            self.buf += bytes(pad)
+
+    def u32(self, value: int) -> None:
+        self.align(4)
+        self.buf += struct.pack('<I', value)
+
+    def time(self, stamp_ns: int) -> None:
+        self.align(4)
+        self.buf += struct.pack('<iI', int(stamp_ns // _NS), int(stamp_ns % _NS))
+
+    def string(self, text: str) -> None:
+        data = text.encode()
+        self.u32(len(data) + 1)
+        self.buf += data + b'\x00'
+
+    def header(self, stamp_ns: int, frame_id: str) -> None:
+        self.time(stamp_ns)
+        self.string(frame_id)
+
+    def pose(self, estimate: CameraEstimate) -> None:
+        self.align(8)
+        q = quaternion_xyzw_from_matrix(estimate.pose.enu_from_optical)
+        self.buf += _POSE.pack(*estimate.pose.position_enu_m, *q)
+
+
+def tie_point_array_cdr(image_stamp_ns: int, tie_points: Iterable[TiePoint], *, stamp_ns: int,
+                        frame_id: str) -> bytes:
+    """The CDR of :func:`tie_point_array_msg`, written directly (the per-frame hot path)."""
+    w = _Cdr()
+    w.header(stamp_ns, frame_id)
+    w.time(image_stamp_ns)
+    tps = list(tie_points)
+    w.u32(len(tps))
+    nan3 = (math.nan, math.nan, math.nan)
+    for tp in tps:
+        w.align(8)  # a TiePoint's size is a multiple of 8: only the first one needs padding
+        pos = tp.position_enu_m
+        triangulated = pos is not None and bool(np.isfinite(pos).all())
+        obs = tp.observations
+        w.buf += _TIE_POINT_HEAD.pack(int(tp.track_id), int(tp.kind), triangulated,
+                                      *(pos if triangulated else nan3),
+                                      float(tp.reprojection_rms_px), len(obs))
+        if obs:
+            w.buf += struct.pack('<' + _OBSERVATION * len(obs), *(
+                v for o in obs for v in (o.stamp_ns // _NS, o.stamp_ns % _NS, o.u_px, o.v_px)))
+    return bytes(w.buf)
+
+
+def pose_array_cdr(estimates: Iterable[CameraEstimate], stamp_ns: int, frame_id: str) -> bytes:
+    """The CDR of :func:`pose_array_msg`."""
+    w = _Cdr()
+    w.header(stamp_ns, frame_id)
+    cams = list(estimates)
+    w.u32(len(cams))
+    for cam in cams:
+        w.pose(cam)
+    return bytes(w.buf)
+
+
+def path_cdr(estimates: Iterable[CameraEstimate], stamp_ns: int, frame_id: str) -> bytes:
+    """The CDR of :func:`path_msg` (poses in stamp order)."""
+    w = _Cdr()
+    w.header(stamp_ns, frame_id)
+    cams = sorted(estimates, key=lambda e: e.stamp_ns)
+    w.u32(len(cams))
+    for cam in cams:
+        w.header(cam.stamp_ns, frame_id)
+        w.pose(cam)
+    return bytes(w.buf)
+
+
 @dataclass(frozen=True)
 class Encoded:
     """One serialized output: its output name (a key of DEFAULT_OUTPUT_TOPICS), type and CDR."""
@@ -238,26 +329,64 @@ class Encoded:
     stamp_ns: int
 
 
+class _TiePointCloud:
+    """Every triangulated tie point's latest position, in numpy rows (the cumulative cloud)."""
+
+    def __init__(self) -> None:
+        self.rows = np.zeros(1024, dtype=_CLOUD_DTYPE)
+        self.valid = np.zeros(1024, dtype=bool)
+        self.index: dict[int, int] = {}
+
+    def update(self, tie_points: Iterable[TiePoint]) -> None:
+        for tp in tie_points:
+            row = self.index.get(tp.track_id)
+            pos = tp.position_enu_m
+            if pos is None or not np.isfinite(pos).all():
+                if row is not None:  # rejected by the adjustment: out of the cloud
+                    self.valid[row] = False
+                continue
+            if row is None:
+                row = self.index[tp.track_id] = len(self.index)
+                if row >= len(self.rows):
+                    self.rows = np.concatenate([self.rows, np.zeros_like(self.rows)])
+                    self.valid = np.concatenate([self.valid, np.zeros_like(self.valid)])
+            self.rows[row] = (pos[0], pos[1], pos[2], tp.track_id & 0xFFFFFFFF,
+                              min(len(tp.observations), 65535), int(tp.kind), 0)
+            self.valid[row] = True
+
+    def msg(self, stamp_ns: int, frame_id: str) -> Any:
+        pts = self.rows[:len(self.index)][self.valid[:len(self.index)]]
+        return point_cloud_msg(np.stack([pts['x'], pts['y'], pts['z']], axis=1),
+                               pts['track_id'], pts['observations'], pts['kind'],
+                               stamp_ns=stamp_ns, frame_id=frame_id)
+
+
 class OutputEncoder:
     """Encodes frame results into the outputs, keeping the survey state the cumulative outputs
     need (every camera's latest estimate for the trajectory, every triangulated tie point for the
-    cloud). ``map_frame`` names the ENU frame; ``camera_frame`` the images' optical frame."""
+    cloud). ``map_frame`` names the ENU frame; ``camera_frame`` the images' optical frame.
+
+    The cumulative cloud grows with the survey (20 bytes per tie point), so it is encoded with
+    every ``cloud_interval_frames``-th frame (and the first), not with each one; counting frames,
+    not seconds, keeps the outputs of a replay identical to the bag processor's.
+    """
 
     def __init__(self, *, map_frame: str = 'map', camera_frame: str = 'thermal_optical',
-                 cumulative: bool = True) -> None:
+                 cumulative: bool = True, cloud_interval_frames: int = 10) -> None:
         self.map_frame = map_frame
         self.camera_frame = camera_frame
         self.cumulative = cumulative
+        self.cloud_interval_frames = max(1, int(cloud_interval_frames))
         self._cameras: dict[int, CameraEstimate] = {}
-        self._points: dict[int, tuple[np.ndarray, int, int]] = {}
+        self._cloud = _TiePointCloud()
+        self._frames = 0
 
     def encode_frame(self, result: FrameResult, *, stamp_ns: int | None = None) -> list[Encoded]:
         """The per-image outputs; ``stamp_ns`` (production time) defaults to the image stamp."""
         now = result.stamp_ns if stamp_ns is None else stamp_ns
         out = [
-            Encoded('tie_points', TIE_POINT_ARRAY, serialize(tie_point_array_msg(
-                result.stamp_ns, result.tie_points, stamp_ns=now, frame_id=self.map_frame),
-                TIE_POINT_ARRAY), now),
+            Encoded('tie_points', TIE_POINT_ARRAY, tie_point_array_cdr(
+                result.stamp_ns, result.tie_points, stamp_ns=now, frame_id=self.map_frame), now),
             Encoded('frame_stats', FRAME_STATS,
                     serialize(frame_stats_msg(result.stats, self.camera_frame), FRAME_STATS), now),
         ]
@@ -266,38 +395,32 @@ class OutputEncoder:
             out.append(Encoded('camera_pose', POSE_STAMPED,
                                serialize(pose_stamped_msg(own[0], self.map_frame), POSE_STAMPED),
                                now))
-        out.append(Encoded('camera_poses', POSE_ARRAY, serialize(
-            pose_array_msg(result.cameras, now, self.map_frame), POSE_ARRAY), now))
+        out.append(Encoded('camera_poses', POSE_ARRAY,
+                           pose_array_cdr(result.cameras, now, self.map_frame), now))
         if not self.cumulative:
             return out
         for cam in result.cameras:
             self._cameras[cam.stamp_ns] = cam
-        for tp in result.tie_points:
-            if tp.position_enu_m is not None and np.isfinite(tp.position_enu_m).all():
-                self._points[tp.track_id] = (tp.position_enu_m, len(tp.observations), int(tp.kind))
-            else:
-                self._points.pop(tp.track_id, None)
-        out.append(Encoded('trajectory', PATH, serialize(
-            path_msg(self._cameras.values(), now, self.map_frame), PATH), now))
-        out.append(Encoded('tie_point_cloud', POINT_CLOUD2,
-                           serialize(self._cloud(now), POINT_CLOUD2), now))
+        self._cloud.update(result.tie_points)
+        out.append(Encoded('trajectory', PATH,
+                           path_cdr(self._cameras.values(), now, self.map_frame), now))
+        if self._frames % self.cloud_interval_frames == 0:
+            out.append(Encoded('tie_point_cloud', POINT_CLOUD2, serialize(
+                self._cloud.msg(now, self.map_frame), POINT_CLOUD2), now))
+        self._frames += 1
         return out
 
-    def _cloud(self, stamp_ns: int) -> Any:
-        ids = np.fromiter(self._points.keys(), dtype=np.uint64, count=len(self._points))
-        vals = list(self._points.values())
-        pos = np.array([v[0] for v in vals]).reshape(-1, 3)
-        nobs = np.array([v[1] for v in vals], dtype=np.int64)
-        kinds = np.array([v[2] for v in vals], dtype=np.int64)
-        return point_cloud_msg(pos, ids, nobs, kinds, stamp_ns=stamp_ns, frame_id=self.map_frame)
-
     def encode_survey(self, survey: SurveyResult, *, stamp_ns: int) -> list[Encoded]:
-        """The final products after global refinement: all tie points and the trajectory."""
+        """The final products after global refinement: all tie points (array and cloud) and
+        the trajectory."""
         last = max((c.stamp_ns for c in survey.cameras), default=0)
+        cloud = _TiePointCloud()
+        cloud.update(survey.tie_points)
         return [
-            Encoded('final_tie_points', TIE_POINT_ARRAY, serialize(tie_point_array_msg(
-                last, survey.tie_points, stamp_ns=stamp_ns, frame_id=self.map_frame),
-                TIE_POINT_ARRAY), stamp_ns),
-            Encoded('final_trajectory', PATH, serialize(
-                path_msg(survey.cameras, stamp_ns, self.map_frame), PATH), stamp_ns),
+            Encoded('tie_point_cloud', POINT_CLOUD2,
+                    serialize(cloud.msg(stamp_ns, self.map_frame), POINT_CLOUD2), stamp_ns),
+            Encoded('final_tie_points', TIE_POINT_ARRAY, tie_point_array_cdr(
+                last, survey.tie_points, stamp_ns=stamp_ns, frame_id=self.map_frame), stamp_ns),
+            Encoded('final_trajectory', PATH,
+                    path_cdr(survey.cameras, stamp_ns, self.map_frame), stamp_ns),
         ]

@@ -52,7 +52,8 @@ class MatcherNode(Node):
         self._lock = threading.Lock()  # assembler and counters: executor vs worker thread
         self._assembler = FrameAssembler(self.settings.sync)
         self._encoder = OutputEncoder(map_frame=cfg.map_frame,
-                                      cumulative=cfg.publish_cumulative)
+                                      cumulative=cfg.publish_cumulative,
+                                      cloud_interval_frames=cfg.cloud_interval_frames)
         self._errors: collections.Counter[str] = collections.Counter()
         self._latencies_ms: collections.deque[float] = collections.deque(maxlen=_LATENCY_WINDOW)
         self._last_warn: dict[str, float] = {}

@@ -39,6 +39,7 @@ class NodeConfig:
     log_inputs: bool = False  # also log the raw input messages to the MCAP file
     mcap_compression: str = 'none'  # none or zstd (per chunk)
     publish_cumulative: bool = True  # trajectory (Path) and tie-point cloud of the whole survey
+    cloud_interval_frames: int = 10  # the cumulative cloud with every n-th frame (it grows)
     finish_on_shutdown: bool = True  # run the global refinement and publish/log it at shutdown
     diagnostics_period_s: float = 1.0  # period of the diagnostic_msgs status
     warning_throttle_s: float = 5.0  # a repeated warning of the same reason at most this often
@@ -58,6 +59,7 @@ class NodeConfig:
         check_range(self, 'image_qos_depth', 1, 1000)
         check_range(self, 'output_qos_depth', 1, 10000)
         check_range(self, 'queue_size', 1, 1000)
+        check_range(self, 'cloud_interval_frames', 1, 100000)
         check_range(self, 'diagnostics_period_s', 0.0, 3600.0, low_open=True)
         check_range(self, 'warning_throttle_s', 0.0, 3600.0)
         if not isinstance(self.mcap_log_path, str):

@@ -59,7 +59,7 @@ def test_log_reads_back_with_rclpy_and_has_rosbag2_metadata(tmp_path):
 
     path = tmp_path / 'out.mcap'
     results = [make_frame_result(k) for k in range(1, 4)]
-    with McapLog(path) as log:
+    with McapLog(path, encoder=encode.OutputEncoder(cloud_interval_frames=1)) as log:
         log.write_enu_origin(EnuFrame(23.25, 113.27, 10.0))
         for r in results:
             log.write_frame_result(r)
@@ -103,7 +103,8 @@ def test_log_reads_back_with_rclpy_and_has_rosbag2_metadata(tmp_path):
     assert [len(p.poses) for p in paths] == [1, 2, 3]
     clouds = [deserialize_message(m.data, PointCloud2) for m in msgs
               if m.topic == 'matcher/tie_point_cloud']
-    assert [c.width for c in clouds] == [4, 8, 12]  # 4 triangulated of 5 per frame, cumulative
+    # 4 triangulated of 5 per frame, cumulative; then the final cloud of the survey result.
+    assert [c.width for c in clouds] == [4, 8, 12, 4]
     pts = np.frombuffer(bytes(clouds[0].data), dtype=np.dtype(
         [('x', '<f4'), ('y', '<f4'), ('z', '<f4'), ('id', '<u4'), ('n', '<u2'), ('k', 'u1'),
          ('p', 'u1')]))
@@ -182,3 +183,20 @@ def test_sigkill_leaves_complete_chunks_readable(tmp_path):
     tpa = [encode.deserialize(m.data, encode.TIE_POINT_ARRAY) for m in images]
     stamps = [t.image_stamp.sec for t in tpa]
     assert stamps == list(range(stamps[0], stamps[0] + len(stamps)))
+
+
+def test_direct_cdr_writers_equal_the_typestore_serializer():
+    results = [make_frame_result(k, n_points=40) for k in range(1, 4)]
+    tps = [tp for r in results for tp in r.tie_points]
+    cams = [c for r in results for c in r.cameras][::-1]
+    now = T0 + 123_456_789
+    assert encode.tie_point_array_cdr(T0, tps, stamp_ns=now, frame_id='map') == \
+        encode.serialize(encode.tie_point_array_msg(T0, tps, stamp_ns=now, frame_id='map'),
+                         encode.TIE_POINT_ARRAY)
+    assert encode.tie_point_array_cdr(T0, (), stamp_ns=now, frame_id='') == \
+        encode.serialize(encode.tie_point_array_msg(T0, (), stamp_ns=now, frame_id=''),
+                         encode.TIE_POINT_ARRAY)
+    assert encode.pose_array_cdr(cams, now, 'map') == \
+        encode.serialize(encode.pose_array_msg(cams, now, 'map'), encode.POSE_ARRAY)
+    assert encode.path_cdr(cams, now, 'map_frame') == \
+        encode.serialize(encode.path_msg(cams, now, 'map_frame'), encode.PATH)
