@@ -15,6 +15,7 @@ as sustained when its tie points arrive; drops are the node's own counts.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import subprocess
 import sys
@@ -54,7 +55,7 @@ def run_rate(bag: Path, image_rate: float, interval_s: float, domain: int,
              log_dir: Path, sensor_qos: str = 'sensor_data') -> dict:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from pv_thermal_msgs.msg import TiePointArray
+    from pv_thermal_msgs.msg import FrameStats, TiePointArray
     from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
@@ -73,7 +74,9 @@ def run_rate(bag: Path, image_rate: float, interval_s: float, domain: int,
     received: dict[int, float] = {}
     published: dict[int, float] = {}
     diags: list = []
+    pipeline_ms: list[float] = []
     spinner = None
+    load = os.getloadavg()[0]
     try:
         sub = Node('bench_subscriber', context=ctx)
         qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
@@ -90,6 +93,8 @@ def run_rate(bag: Path, image_rate: float, interval_s: float, domain: int,
         sub.create_subscription(Image, IMAGE_TOPIC, on_image, QoSProfile(
             depth=20, reliability=ReliabilityPolicy.RELIABLE), raw=True)
         sub.create_subscription(TiePointArray, 'matcher/tie_points', on_ties, qos)
+        sub.create_subscription(FrameStats, 'matcher/frame_stats',
+                                lambda m: pipeline_ms.append(m.time_total_ms), qos)
         sub.create_subscription(DiagnosticArray, '/diagnostics', diags.append, qos)
         executor = rclpy.executors.SingleThreadedExecutor(context=ctx)
         executor.add_node(sub)
@@ -141,6 +146,8 @@ def run_rate(bag: Path, image_rate: float, interval_s: float, domain: int,
         'p50': float(np.percentile(lat, 50)) if lat.size else float('nan'),
         'p95': float(np.percentile(lat, 95)) if lat.size else float('nan'),
         'max': float(lat.max()) if lat.size else float('nan'),
+        'pipeline_p50': float(np.median(pipeline_ms)) if pipeline_ms else float('nan'),
+        'load': load,
     }
 
 
@@ -168,13 +175,14 @@ def main(argv: list[str] | None = None) -> int:
     best = max((r['rate'] for r in sustained), default=None)
     print()
     print('| image rate (img/s) | images sent | with tie points | dropped (queue) | '
-          'throughput (img/s) | latency p50 (ms) | p95 (ms) | max (ms) |')
-    print('|---|---|---|---|---|---|---|---|')
+          'throughput (img/s) | latency p50 (ms) | p95 (ms) | max (ms) | pipeline p50 (ms) | '
+          'load avg |')
+    print('|---|---|---|---|---|---|---|---|---|---|')
     for r in rows:
         mark = ' (max sustained)' if r['rate'] == best else ''
         print(f'| {r["rate"]:g}{mark} | {r["sent"]} | {r["tied"]} | {r["dropped"]} '
               f'({r["queue_drops"]}) | {r["throughput"]:.2f} | {r["p50"]:.0f} | '
-              f'{r["p95"]:.0f} | {r["max"]:.0f} |')
+              f'{r["p95"]:.0f} | {r["max"]:.0f} | {r["pipeline_p50"]:.0f} | {r["load"]:.1f} |')
     print(f'\nsensor_qos {args.sensor_qos}; max sustained rate: {best:g} img/s' if best
           else f'\nsensor_qos {args.sensor_qos}; no rate was sustained')
     return 0
