@@ -58,6 +58,7 @@ class Measured:
     returncode: int
     wall_s: float
     max_rss_mb: float
+    cpu_s: float = float('nan')  # user + system time of the process and its waited-for children
 
 
 def run_measured(cmd: Sequence[str], log_path: Path, env: dict[str, str] | None = None
@@ -74,7 +75,17 @@ def run_measured(cmd: Sequence[str], log_path: Path, env: dict[str, str] | None 
         wall = time.perf_counter() - t0
     proc.returncode = os.waitstatus_to_exitcode(status)
     # Linux reports ru_maxrss in KiB.
-    return Measured(proc.returncode, wall, usage.ru_maxrss / 1024.0)
+    return Measured(proc.returncode, wall, usage.ru_maxrss / 1024.0,
+                    usage.ru_utime + usage.ru_stime)
+
+
+def single_core_env() -> dict[str, str]:
+    """The environment of every method: one thread each for BLAS/OpenMP (COLMAP gets
+    ``--threads 1``), so times compare methods, not how many cores each grabbed."""
+    env = dict(os.environ)
+    for name in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS'):
+        env[name] = '1'
+    return env
 
 
 def _tool(name: str) -> str:
@@ -86,6 +97,16 @@ matcher_node:
   ros__parameters:
     frontend.mode: 'sift_baseline'
 """
+NOTES = """- tie points = tracks, obs = observations (the paper's "points": point features and line
+  endpoints); used = in the adjusted solution (>= 2 observations in aligned images). For COLMAP,
+  total tracks are the connected components of its verified matches, which its mapper may split
+  into several 3D points (used can exceed total).
+- cam err: camera position RMSE vs truth: absolute; after removing the common offset; after a
+  best-fit similarity (the block's own geometry). rot: rotation error median after the similarity.
+- RMS adj vs GNSS: adjusted minus GNSS positions of the aligned images (the paper's metric).
+- wall/CPU s/image: the whole process (bag reading, matching, adjustment, export) over all
+  images, one thread for each method; colmap_on_ours adds its time to ours' (it maps ours' tie
+  points). peak MB: the process's max RSS (wait4)."""
 PAPER_ROWS = """Paper Table 2 (3767 real images, Metashape adjustment of each method's tie points):
 | Method | Aligned | Total points | Used points | RMS adj X/Y/Z (cm) |
 | proposed | 3767 | 2,465,068 | 2,465,068 | 26.0/23.4/59.4 |
@@ -160,7 +181,9 @@ def table_row(method: str, measured: Measured | None, images: int, evaluation: d
         'rot p50 after sim (deg)': (f'{cams["rotation_error_helmert_deg"]["median"]:.2f}'
                                     if 'rotation_error_helmert_deg' in cams else '-'),
         'RMS adj vs GNSS X/Y/Z (cm)': _xyz(summary.get('adjustment_rms_m'), 100.0, 1),
-        's/image': f'{measured.wall_s / max(images, 1):.2f}' if measured else '-',
+        'wall s/image': f'{measured.wall_s / max(images, 1):.2f}' if measured else '-',
+        'CPU s/image': (f'{measured.cpu_s / max(images, 1):.2f}'
+                        if measured and _finite(measured.cpu_s) else '-'),
         'peak MB': f'{measured.max_rss_mb:.0f}' if measured else '-',
     }
 
@@ -177,17 +200,33 @@ def format_table(rows: Sequence[dict[str, object]]) -> str:
     return '\n'.join([line, rule, *body])
 
 
+def _truth_readable(truth: Path) -> bool:
+    from pv_thermal_matcher.core.errors import PvThermalError
+    from pv_thermal_matcher.sim.truth import load_truth
+
+    try:
+        load_truth(truth)
+    except (PvThermalError, OSError):
+        return False
+    return True
+
+
 def simulate(name: str, survey_dir: Path, seed: int, log: Path) -> tuple[Path, Path]:
-    """The survey's bag and truth folder, simulated unless already there."""
+    """The survey's bag and truth folder, simulated unless already there (and readable: a
+    survey from an older simulator is made again, and its runs are dropped)."""
     bag, truth = survey_dir / 'survey', survey_dir / 'truth'
-    if not (bag.exists() and (truth / 'scene.json').is_file()):
-        cmd = [_tool('simulate_flight'), '--output', str(survey_dir), '--seed', str(seed),
-               '--no-progress', *SURVEYS[name]]
-        m = run_measured(cmd, log)
-        if m.returncode != 0:
-            msg = f'simulate_flight failed (exit {m.returncode}), see {log}'
-            raise SystemExit(msg)
-        print(f'[{name}] simulated in {m.wall_s:.0f} s', flush=True)
+    if bag.exists() and (truth / 'scene.json').is_file() and _truth_readable(truth):
+        return bag, truth
+    for stale in (bag, truth, survey_dir / 'runs'):
+        if stale.exists():
+            shutil.rmtree(stale)
+    cmd = [_tool('simulate_flight'), '--output', str(survey_dir), '--seed', str(seed),
+           '--no-progress', *SURVEYS[name]]
+    m = run_measured(cmd, log)
+    if m.returncode != 0:
+        msg = f'simulate_flight failed (exit {m.returncode}), see {log}'
+        raise SystemExit(msg)
+    print(f'[{name}] simulated in {m.wall_s:.0f} s', flush=True)
     return bag, truth
 
 
@@ -204,7 +243,7 @@ def run_method(method: str, bag: Path, survey_dir: Path, truth: Path, images: in
         if run_dir.exists():
             shutil.rmtree(run_dir)  # the bench's own folder; process_bag never overwrites
         cmd = method_command(method, bag, run_dir, survey_dir, colmap_max_runtime_s)
-        measured = run_measured(cmd, survey_dir / 'logs' / f'{method}.log')
+        measured = run_measured(cmd, survey_dir / 'logs' / f'{method}.log', single_core_env())
         run_dir.mkdir(parents=True, exist_ok=True)
         record.write_text(json.dumps(measured.__dict__) + '\n')
     evaluation: dict = {}
@@ -224,6 +263,7 @@ def gnss_row(truth: Path, survey_dir: Path, images: int) -> dict[str, object]:
     row = table_row('raw GNSS/attitude', None, images, evaluate_run(run_dir, truth),
                     {'images_aligned': images, 'adjustment_rms_m': [0.0, 0.0, 0.0]})
     row['tie points total/used'] = row['obs total/used'] = '-'
+    row['RMS adj vs GNSS X/Y/Z (cm)'] = '-'
     return row
 
 
@@ -239,12 +279,12 @@ def bench_survey(name: str, out: Path, methods: Sequence[str], *, seed: int,
         print(f'[{name}] {method} ...', flush=True)
         rows.append(run_method(method, bag, survey_dir, truth, images, colmap_max_runtime_s,
                                reuse and method not in fresh))
-        print(f'[{name}] {method}: {rows[-1]["s/image"]} s/image, {rows[-1]["peak MB"]} MB',
-              flush=True)
+        print(f'[{name}] {method}: {rows[-1]["wall s/image"]} s/image, '
+              f'{rows[-1]["peak MB"]} MB', flush=True)
     sim_args = ' '.join([*SURVEYS[name], '--seed', str(seed)])
     text = (f'Survey {name!r}: {images} images (simulate_flight {sim_args}); every method in its '
             f'own process, one after the other, on this machine ({os.cpu_count()} cores)\n\n'
-            f'{format_table(rows)}\n')
+            f'{format_table(rows)}\n\n{NOTES}\n')
     print('\n' + text, flush=True)
     (survey_dir / 'comparison.md').write_text(text + '\n' + PAPER_ROWS + '\n')
     (survey_dir / 'comparison.json').write_text(json.dumps(rows, indent=2) + '\n')
