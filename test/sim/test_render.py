@@ -10,12 +10,12 @@ from pv_thermal_matcher.sim.scene import KIND_PANEL
 BLOCK = BlockConfig().block_size_px
 
 
-def _blocks(image, surface_id):
-    """(mean blue, panel fraction) of every full 100 x 100 block."""
+def _blocks(image, surface_id, stride=BLOCK):
+    """(mean blue, panel fraction) of every full 100 x 100 block (placed every ``stride`` px)."""
     out = []
     h, w = surface_id.shape
-    for y in range(0, h - BLOCK + 1, BLOCK):
-        for x in range(0, w - BLOCK + 1, BLOCK):
+    for y in range(0, h - BLOCK + 1, stride):
+        for x in range(0, w - BLOCK + 1, stride):
             blk = (slice(y, y + BLOCK), slice(x, x + BLOCK))
             out.append((image[blk][..., 2].mean(), ((surface_id[blk] >> 56) == KIND_PANEL).mean()))
     return np.array(out)
@@ -39,6 +39,10 @@ def test_open_ground_is_blue_or_purple(utility_survey):
     assert ground.mean() > 0.3  # wide utility spacing shows the ground between the rows
     assert img.image[ground][:, 2].mean() > 90
     assert img.image[(img.surface_id >> 56) == KIND_PANEL][:, 2].mean() < 64
+    # the block rule: blocks of open ground (shadows included) are not PV blocks
+    stats = _blocks(img.image, img.surface_id, stride=20)
+    open_ground = stats[stats[:, 1] < 0.05]
+    assert len(open_ground) >= 3 and (open_ground[:, 0] > 64).all()
 
 
 def test_ironbow_lut_runs_from_dark_blue_through_orange_to_white():
