@@ -40,8 +40,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument('--turn-images', type=int, default=2, help='images on each strip-end turn')
     p.add_argument('--compressed', action='store_true',
                    help='JPEG images on /thermal/image_raw/compressed instead of raw Image')
-    p.add_argument('--mcap', action='store_true',
-                   help='write one .mcap file instead of a rosbag2 folder')
+    form = p.add_mutually_exclusive_group()
+    form.add_argument('--rosbag2-dir', action='store_true',
+                      help='write a rosbag2 folder DIR/survey/ (metadata.yaml + .mcap; default)')
+    form.add_argument('--mcap', action='store_true',
+                      help='write one .mcap file DIR/survey.mcap instead of a rosbag2 folder')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
     return p
 
@@ -55,7 +58,6 @@ def main(args: list[str] | None = None) -> int:
     from ..sim.render import RenderConfig
     from ..sim.scene import scene_preset
     from ..sim.survey import SurveyConfig, simulate
-    from ..sim.truth import save_truth
 
     ns = _parser().parse_args(args)
     try:
@@ -79,9 +81,7 @@ def main(args: list[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         survey = simulate(config)
-        priors = {int(st): survey.prior(i).pose for i, st in enumerate(survey.stamps_ns)}
-        save_truth(out / 'truth', survey.truth, seed=ns.seed, survey=config.to_dict(),
-                   priors=priors)
+        survey.save_truth(out / 'truth')
         with tqdm(total=len(survey), unit='img', disable=ns.no_progress,
                   desc='simulate_flight') as bar:
             counts = write_survey_bag(survey, bag, compressed=ns.compressed, single_file=ns.mcap,

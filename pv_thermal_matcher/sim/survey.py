@@ -10,6 +10,8 @@ lazily.
         f.stamp_ns, f.image, f.encoding, f.intrinsics, f.true_pose, f.prior
         f.as_frame()                   # core.types.Frame for the pipeline
     survey.truth.raycast(stamp_ns, uv_px)   # (N, 3) ENU points, NaN where nothing
+    survey.truth.transfer(stamp_a, uv_px, stamp_b)   # the exact correspondences in image b
+    survey.save_truth(directory)            # truth/ files as simulate_flight writes them
     survey.enu, survey.mean_ground_height_m, survey.sensors (SensorStreams)
 
 ``SimFrame.prior`` is what the sensors give at the image stamp: GNSS fixes interpolated linearly
@@ -22,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -33,7 +36,7 @@ from .flight import FlightConfig, FlightPlan, plan_flight
 from .render import RenderConfig, RenderedImage, Renderer
 from .scene import LAYOUTS, Scene, SceneConfig, scene_preset
 from .sensors import SensorConfig, SensorStreams, prior_at, simulate_sensors
-from .truth import GroundTruth
+from .truth import GroundTruth, save_truth
 
 # Baiyun District, Guangzhou (the paper's site); ellipsoidal height of the ground there ~ 10 m.
 DEFAULT_ORIGIN = (23.2500, 113.2700, 10.0)
@@ -125,6 +128,12 @@ class Survey:
         return SimFrame(index, int(self.stamps_ns[index]), r.image, r.encoding, r.jpeg,
                         self.intrinsics, self.true_poses[index], self.prior(index),
                         int(self.plan.strip[index]), r.depth_m, r.temperature_c)
+
+    def save_truth(self, directory: str | Path) -> None:
+        """Write the ground truth (cameras.csv, priors.csv, scene.json; see :mod:`.truth`)."""
+        priors = {int(s): self.prior(i).pose for i, s in enumerate(self.stamps_ns)}
+        save_truth(Path(directory), self.truth, seed=self.config.seed,
+                   survey=self.config.to_dict(), priors=priors)
 
     def frames(self, indices: range | list[int] | None = None) -> Iterator[SimFrame]:
         """Render frames one at a time, in stamp order by default."""

@@ -16,7 +16,6 @@ from pv_thermal_matcher.io.exports import (
 )
 from pv_thermal_matcher.sim.evaluate import camera_errors, evaluate_run, helmert, pair_correctness
 from pv_thermal_matcher.sim.scene import KIND_PANEL
-from pv_thermal_matcher.sim.truth import save_truth
 
 
 def _exact_pairs(truth, n=200, seed=0):
@@ -36,8 +35,7 @@ def _exact_pairs(truth, n=200, seed=0):
 @pytest.fixture(scope='module')
 def truth_dir(dense_survey, tmp_path_factory):
     d = tmp_path_factory.mktemp('truth')
-    priors = {int(s): dense_survey.prior(i).pose for i, s in enumerate(dense_survey.stamps_ns)}
-    save_truth(d, dense_survey.truth, seed=11, priors=priors)
+    dense_survey.save_truth(d)
     return d
 
 
