@@ -95,6 +95,10 @@ class CriteriaConfig:
     use_slope: bool = True
     use_coordinate_difference: bool = True
     use_reprojection: bool = True
+    # delta_4 needs relative poses better than the raw GNSS/attitude (metres, ~1 deg, far above
+    # 3 px): the new image's pose is refined from each pair's matches first (criteria.py).
+    # False checks against the raw prior (for measuring what the refinement buys).
+    refine_pose: bool = True
     # Coordinate difference (2.2.3): a match is a gross error when its displacement residual
     # after the pair's mapping deviates from the pair's median by more than this many robust
     # sigmas (1.4826 MAD), but never below the floor (parallax of panels vs. ground).

@@ -11,12 +11,15 @@ Each function returns a keep mask so the caller can count what each criterion re
   detected from the yaw) skips the criterion, as in the paper.
 * Coordinate difference (2.2.3): the residual displacement of each match after the pair's
   mapping must agree with the robust centre of all matches of the pair (median, 1.4826 MAD).
+  (Across pairs, the front end also drops a pair whose ties contradict the image's other pairs.)
 * Reprojection (delta_4): forward intersection and reprojection. Raw GNSS / attitude errors alone
-  exceed 3 px, so the new image's pose is first refined from the pair's surviving matches: PnP of
-  the stored image's rays cut at the mean ground (plus feature) height, then once more on the
-  intersected points (a two-view adjustment with the stored image fixed). The intersected point
-  must also fall inside a height band around the ground: a whole-module shift along the
-  epipolar line intersects perfectly but metres above or below the site.
+  exceed 3 px, so the new image's pose is first refined from the pair's surviving matches: a
+  RANSAC PnP of the stored image's rays cut at the mean ground (plus feature) height, then PnP
+  once more on the intersected inliers (a two-view adjustment with the stored image fixed; the
+  scale comes from the plane cut). The error is the SUM of both images' reprojection errors:
+  the linear intersection splits a mismatch between the two images, so one image shows only
+  half of it. The intersected point must also fall inside a height band around the ground: a
+  whole-module shift along the epipolar line intersects perfectly but metres above or below.
 """
 
 from __future__ import annotations
@@ -217,11 +220,14 @@ def reprojection_check(pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: Cam
 def reprojection_ok(pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: CameraIntrinsics,
                     intrinsics_b: CameraIntrinsics, uv_a: np.ndarray, uv_b: np.ndarray,
                     heights_m: np.ndarray, *, error_max_px: float, ground_height_m: float,
-                    below_m: float, above_m: float) -> tuple[np.ndarray, CameraPose]:
-    """Keep mask (K,) of the reprojection criterion and the refined pose of b it used."""
+                    below_m: float, above_m: float, refine: bool = True
+                    ) -> tuple[np.ndarray, CameraPose]:
+    """Keep mask (K,) of the reprojection criterion and the refined pose of b it used
+    (``refine=False``: b's input pose as it is)."""
     if len(uv_a) == 0:
         return np.zeros(0, bool), pose_b
-    refined = refine_pose(pose_a, pose_b, intrinsics_a, intrinsics_b, uv_a, uv_b, heights_m)
+    refined = (refine_pose(pose_a, pose_b, intrinsics_a, intrinsics_b, uv_a, uv_b, heights_m)
+               if refine else pose_b)
     return reprojection_check(pose_a, refined, intrinsics_a, intrinsics_b, uv_a, uv_b,
                               error_max_px=error_max_px, ground_height_m=ground_height_m,
                               below_m=below_m, above_m=above_m), refined

@@ -3,7 +3,10 @@
 Composition of the stages, in the paper's order (figure 2): block classification, line features
 on PV blocks and point features on background blocks, neighbour selection by footprint overlap
 (coverage criterion), prior-guided pair matching, the line criteria (length, slope, coordinate
-difference), the endpoint cut, the reprojection criterion with a refined pose, and tracks.
+difference), the endpoint cut, the reprojection criterion with a pose refined from the pair's
+line ties, points matched again through that pose on the ground plane (height-aware), the
+cross-pair consistency check (a pair aligned on a repetition shift contradicts the image's other
+pairs), and tracks.
 
 ``FrontendConfig(mode='sift_baseline')`` is the paper's SIFT row for comparison: SIFT on every
 block, nearest neighbour with Lowe's ratio test and a MAGSAC fundamental matrix per pair, no
@@ -245,7 +248,8 @@ class Frontend:
         if cc.use_reprojection and len(li):
             keep_l, pose_ref = crit.reprojection_ok(
                 pose_a, pose_b, old.intrinsics, new.intrinsics, uva_l, uvb_l,
-                np.full(len(li), line_height), **self._band(ground_height_m))
+                np.full(len(li), line_height), refine=cc.refine_pose,
+                **self._band(ground_height_m))
             stats.rejected_reprojection += int((~keep_l).sum())
         h_points = m.h_ab_points
         if pose_ref is not None and keep_l.sum() >= mc.min_line_ties_for_points:
@@ -268,7 +272,7 @@ class Frontend:
             else:
                 keep_p, _ = crit.reprojection_ok(
                     pose_a, pose_b, old.intrinsics, new.intrinsics, uva_p, uvb_p,
-                    np.full(len(pp), ground_height_m), **band)
+                    np.full(len(pp), ground_height_m), refine=cc.refine_pose, **band)
             stats.rejected_reprojection += int((~keep_p).sum())
         uv_a = np.vstack([uva_l, uva_p])
         uv_b = np.vstack([uvb_l, uvb_p])

@@ -53,6 +53,7 @@ class PairMatches:
     align_score: float
     candidate_points: int = 0
     candidate_lines: int = 0
+    align_margin: float = float('inf')
 
     @staticmethod
     def empty(h_ab: np.ndarray | None = None) -> PairMatches:
@@ -199,9 +200,11 @@ def align_image(gray: np.ndarray, scale: float) -> np.ndarray:
 
 
 def coarse_shift(small_a: np.ndarray, small_b: np.ndarray, h_ab: np.ndarray, radius_px: float,
-                 sigma_px: float, scale: float, tiles: int = 4) -> tuple[np.ndarray, float]:
+                 sigma_px: float, scale: float, tiles: int = 4, excl_px: float = 12.0
+                 ) -> tuple[np.ndarray, float, float]:
     """Residual shift (2,) in full-resolution pixels that best aligns a warped by ``h_ab`` with b,
-    and its normalised correlation; (0, nan) when the overlap has no texture.
+    its normalised correlation, and the score margin over the best shift farther than
+    ``excl_px`` from it; (0, nan, inf) when the overlap has no texture.
 
     small_a, small_b: :func:`align_image` of the two images at ``scale``; ``h_ab`` maps
     full-resolution pixels. The score is the correlation minus a
@@ -217,12 +220,12 @@ def coarse_shift(small_a: np.ndarray, small_b: np.ndarray, h_ab: np.ndarray, rad
                                  borderValue=-1.0)
     valid = cv2.erode((warped >= 0).astype(np.uint8), np.ones((5, 5), np.uint8))
     if valid.sum() < 400:
-        return np.zeros(2), float('nan')
+        return np.zeros(2), float('nan'), float('inf')
     if b.std() < 1.0:
-        return np.zeros(2), float('nan')
+        return np.zeros(2), float('nan'), float('inf')
     res = _tiled_correlation(warped, valid, b.astype(np.float32), r, tiles)
     if res is None:
-        return np.zeros(2), float('nan')
+        return np.zeros(2), float('nan'), float('inf')
     dy, dx = np.mgrid[0:res.shape[0], 0:res.shape[1]]
     d2 = ((dx - r) ** 2 + (dy - r) ** 2) / max(1e-6, (sigma_px * scale) ** 2)
     score = res - 0.02 * d2
@@ -237,7 +240,11 @@ def coarse_shift(small_a: np.ndarray, small_b: np.ndarray, h_ab: np.ndarray, rad
             if den < 0:
                 sub[k] = 0.5 * (lo - hi) / den
     shift_small = np.array([ix - r + sub[0], iy - r + sub[1]])
-    return shift_small / scale, float(res[iy, ix])
+    # Runner-up outside the gate around the peak: a repetition shift that scores almost as
+    # well makes the alignment ambiguous.
+    far = (dx - ix) ** 2 + (dy - iy) ** 2 > (excl_px * scale) ** 2
+    margin = float(score[iy, ix] - score[far].max()) if far.any() else float('inf')
+    return shift_small / scale, float(res[iy, ix]), margin
 
 
 def _shifted(h_ab: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
@@ -361,7 +368,8 @@ def match_pair(a_points: PointFeatures, a_lines: LineFeatures, a_small: np.ndarr
     if h0 is None:
         return PairMatches.empty()
     radius = min(config.search_radius_max_px, max(config.search_radius_min_px, 3.0 * sigma_px))
-    shift, score = coarse_shift(a_small, b_small, h0, radius, sigma_px, config.align_scale)
+    shift, score, margin = coarse_shift(a_small, b_small, h0, radius, sigma_px,
+                                        config.align_scale, excl_px=2.0 * config.gate_radius_px)
     h1 = _shifted(h0, shift)
     wide = 1.5 * config.gate_radius_px
     p1 = match_points(a_points, b_points, h1, wide, config)
@@ -376,4 +384,5 @@ def match_pair(a_points: PointFeatures, a_lines: LineFeatures, a_small: np.ndarr
     points = match_points(a_points, b_points, h_points, gate, config)
     lines = match_lines(a_lines, b_lines, h_lines, gate, config)
     return PairMatches(points, lines, h_lines, h_points, shift, score,
-                       candidate_points=len(points), candidate_lines=len(lines))
+                       candidate_points=len(points), candidate_lines=len(lines),
+                       align_margin=margin)

@@ -57,16 +57,16 @@ def test_coarse_shift_recovers_the_prior_error_on_a_repetitive_grid():
     a = panel_grid(seed=1)
     h = _h_true()
     b = warp(a, h)
-    shift, score = coarse_shift(align_image(a, 0.5), align_image(b, 0.5),
-                                _prior_error(h, 15.0, -9.0), 40.0, 20.0, 0.5)
+    shift, score, margin = coarse_shift(align_image(a, 0.5), align_image(b, 0.5),
+                                        _prior_error(h, 15.0, -9.0), 40.0, 20.0, 0.5)
     assert np.allclose(shift, [-15.0, 9.0], atol=2.0)
-    assert score > 0.5
+    assert score > 0.5 and margin > 0.0
 
 
 def test_coarse_shift_of_blank_images_is_zero_and_flagged():
     blank = np.zeros((512, 640), np.uint8)
-    shift, score = coarse_shift(blank, blank, np.eye(3), 30.0, 10.0, 0.5)
-    assert np.allclose(shift, 0.0) and math.isnan(score)
+    shift, score, margin = coarse_shift(blank, blank, np.eye(3), 30.0, 10.0, 0.5)
+    assert np.allclose(shift, 0.0) and math.isnan(score) and math.isinf(margin)
 
 
 def test_gated_line_matches_pick_the_true_panel_not_its_neighbour():
