@@ -1,8 +1,8 @@
-"""A tiny simulated survey bag with bad messages mixed in, for the live node test.
+"""The committed sample survey with bad messages mixed in, for the live node test.
 
-The bag (10 images, 2 strips of 4 plus turns, raw rgb8, ~10 MB) is written with io.bags like
-``simulate_flight`` would, then copied message by message into a second ROS 2 MCAP with these
-injected, each of which the node must count and survive:
+The committed bags/sample survey (14 images, 2 strips of 6 plus 2 turn images) is copied
+message by message into a ROS 2 MCAP with its JPEG images as raw rgb8 sensor_msgs/Image
+(~14 MB), and with these injected, each of which the node must count and survive:
 
 * a duplicate image (same stamp, right after it) and an out-of-order image (an older stamp);
 * an image whose ``step`` does not fit its data, and one with an unknown encoding;
@@ -17,18 +17,23 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from pv_thermal_matcher.io import decode, encode
 from pv_thermal_matcher.io.bags import (
+    IMAGE,
     TOPIC_ATTITUDE,
     TOPIC_GNSS,
     TOPIC_IMAGE,
+    TOPIC_IMAGE_COMPRESSED,
+    BagMessage,
     iter_bag,
-    write_survey_bag,
 )
 from pv_thermal_matcher.io.mcap_log import McapLog
 
 MS = 1_000_000
 S = 1_000_000_000
+COMMITTED_SAMPLE = Path(__file__).resolve().parents[2] / 'bags' / 'sample' / 'survey'
 
 #: What the injected messages must produce (FrameAssembler drop reasons).
 EXPECTED_DROPS = {'image_duplicate': 1, 'image_out_of_order': 1, 'image_invalid': 2,
@@ -45,15 +50,21 @@ def _stamp(msg) -> int:
     return decode.header_stamp_ns(msg)
 
 
-def write_sample_bag(directory: Path, *, seed: int = 1) -> SampleBag:
-    from pv_thermal_matcher.sim.flight import FlightConfig
-    from pv_thermal_matcher.sim.survey import SurveyConfig, simulate
+def _raw_image(m: BagMessage) -> BagMessage:
+    """A CompressedImage bag message as the raw sensor_msgs/Image a camera driver would send."""
+    image, encoding = decode.image_from_compressed_msg(m.message)
+    h, w = image.shape[:2]
+    msg = encode.typestore().types[IMAGE](
+        header=m.message.header, height=h, width=w, encoding=encoding, is_bigendian=0,
+        step=image.nbytes // h, data=np.ascontiguousarray(image).reshape(-1).view(np.uint8))
+    return BagMessage(TOPIC_IMAGE, m.log_time_ns, IMAGE, msg)
 
+
+def write_sample_bag(directory: Path) -> SampleBag:
+    """The committed bags/sample survey (14 images), raw images, bad messages injected."""
     directory.mkdir(parents=True, exist_ok=True)
-    good = directory / 'good.mcap'
-    survey = simulate(SurveyConfig(seed=seed, flight=FlightConfig(strips=2, images_per_strip=4)))
-    write_survey_bag(survey, good, single_file=True)
-    msgs = list(iter_bag(good))
+    msgs = [_raw_image(m) if m.topic == TOPIC_IMAGE_COMPRESSED else m
+            for m in iter_bag(COMMITTED_SAMPLE)]
     images = [m for m in msgs if m.topic == TOPIC_IMAGE]
     stamps = [_stamp(m.message) for m in images]
     # The extra image without attitude: between two real images far enough apart that removing
@@ -94,7 +105,6 @@ def write_sample_bag(directory: Path, *, seed: int = 1) -> SampleBag:
     with McapLog(out) as log:
         for log_ns, topic, typename, msg in rows:
             log.write_input(topic, typename, encode.serialize(msg, typename), log_ns)
-    good.unlink()
     return SampleBag(out, tuple(stamps))
 
 
