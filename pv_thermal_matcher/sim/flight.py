@@ -54,20 +54,16 @@ class FlightConfig:
     jitter_tau_s: float = 1.5
 
     def __post_init__(self) -> None:
-        check_range(self, 'strips', 1, 10000)
-        check_range(self, 'images_per_strip', 1, 100000)
-        check_range(self, 'altitude_m', 5.0, 1000.0)
-        check_range(self, 'front_overlap', 0.0, 0.95)
-        check_range(self, 'side_overlap', 0.0, 0.95)
-        check_range(self, 'heading_deg', -360.0, 360.0)
-        check_range(self, 'capture_interval_s', 0.05, 60.0)
-        check_range(self, 'turn_images', 0, 20)
-        check_range(self, 'start_ns', 0)
-        check_range(self, 'stamp_jitter_s', 0.0, 0.1)
-        for name in ('path_wander_m', 'altitude_wander_m', 'gimbal_jitter_deg', 'yaw_jitter_deg'):
-            check_range(self, name, 0.0, 20.0)
-        check_range(self, 'path_wander_tau_s', 0.1, 1e4)
-        check_range(self, 'jitter_tau_s', 0.05, 1e4)
+        for name, low, high in (
+                ('strips', 1, 10000), ('images_per_strip', 1, 100000),
+                ('altitude_m', 5.0, 1000.0), ('front_overlap', 0.0, 0.95),
+                ('side_overlap', 0.0, 0.95), ('heading_deg', -360.0, 360.0),
+                ('capture_interval_s', 0.05, 60.0), ('turn_images', 0, 20), ('start_ns', 0, None),
+                ('stamp_jitter_s', 0.0, 0.1), ('path_wander_m', 0.0, 20.0),
+                ('altitude_wander_m', 0.0, 20.0), ('gimbal_jitter_deg', 0.0, 20.0),
+                ('yaw_jitter_deg', 0.0, 20.0), ('path_wander_tau_s', 0.1, 1e4),
+                ('jitter_tau_s', 0.05, 1e4)):
+            check_range(self, name, low, high)
 
     @property
     def n_images(self) -> int:

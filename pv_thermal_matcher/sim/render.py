@@ -61,22 +61,17 @@ class RenderConfig:
 
     def __post_init__(self) -> None:
         check_choice(self, 'palette', PALETTES)
-        check_range(self, 'blur_sigma_px', 0.0, 10.0)
-        check_range(self, 'temporal_noise_c', 0.0, 10.0)
-        check_range(self, 'column_fpn_c', 0.0, 10.0)
-        check_range(self, 'row_fpn_c', 0.0, 10.0)
-        check_range(self, 'fpn_drift', 0.0, 1.0)
-        check_range(self, 'vignetting_c', 0.0, 20.0)
-        check_range(self, 'agc_low_percentile', 0.0, 50.0)
-        check_range(self, 'agc_high_percentile', 50.0, 100.0)
-        check_range(self, 'agc_jitter', 0.0, 0.5)
-        check_range(self, 'agc_min_span_c', 0.1, 200.0)
-        check_range(self, 'agc_headroom', 0.0, 0.9)
-        check_range(self, 'agc_floor', 0.0, 0.5)
+        for name, low, high in (
+                ('blur_sigma_px', 0.0, 10.0), ('temporal_noise_c', 0.0, 10.0),
+                ('column_fpn_c', 0.0, 10.0), ('row_fpn_c', 0.0, 10.0), ('fpn_drift', 0.0, 1.0),
+                ('vignetting_c', 0.0, 20.0), ('agc_low_percentile', 0.0, 50.0),
+                ('agc_high_percentile', 50.0, 100.0), ('agc_jitter', 0.0, 0.5),
+                ('agc_min_span_c', 0.1, 200.0), ('agc_headroom', 0.0, 0.9),
+                ('agc_floor', 0.0, 0.5), ('jpeg_quality', 0, 100)):
+            check_range(self, name, low, high)
         if self.agc_floor + self.agc_headroom >= 0.9:
             msg = 'RenderConfig.agc_floor + agc_headroom must leave at least 10 % of the levels'
             raise ConfigError(msg)
-        check_range(self, 'jpeg_quality', 0, 100)
 
     @property
     def encoding(self) -> str:

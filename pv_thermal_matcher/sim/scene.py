@@ -65,18 +65,13 @@ class RowGeometry:
     row_pitch_m: float = 3.7  # horizontal distance between row starts
 
     def __post_init__(self) -> None:
-        check_range(self, 'module_width_m', 0.2, 5.0)
-        check_range(self, 'module_length_m', 0.2, 5.0)
-        check_range(self, 'module_gap_m', 0.0, 0.5)
-        check_range(self, 'frame_width_m', 0.0, 0.2)
-        check_range(self, 'cells_across', 1, 50)
-        check_range(self, 'cells_along', 1, 50)
-        check_range(self, 'modules_up', 1, 10)
-        check_range(self, 'modules_per_table', 1, 500)
-        check_range(self, 'table_gap_m', 0.0, 20.0)
-        check_range(self, 'tilt_deg', 0.0, 60.0)
-        check_range(self, 'low_edge_height_m', 0.0, 10.0)
-        check_range(self, 'row_pitch_m', 0.5, 50.0)
+        for name, low, high in (
+                ('module_width_m', 0.2, 5.0), ('module_length_m', 0.2, 5.0),
+                ('module_gap_m', 0.0, 0.5), ('frame_width_m', 0.0, 0.2), ('cells_across', 1, 50),
+                ('cells_along', 1, 50), ('modules_up', 1, 10), ('modules_per_table', 1, 500),
+                ('table_gap_m', 0.0, 20.0), ('tilt_deg', 0.0, 60.0),
+                ('low_edge_height_m', 0.0, 10.0), ('row_pitch_m', 0.5, 50.0)):
+            check_range(self, name, low, high)
         if self.row_pitch_m < self.depth_m:
             msg = (f'RowGeometry.row_pitch_m must be >= the rows\' horizontal depth '
                    f'{self.depth_m:.2f} m, got {self.row_pitch_m}')
@@ -151,24 +146,24 @@ class SceneConfig:
                 msg = ('SceneConfig.block_size_m must be within [10, 1000] m, '
                        f'got {self.block_size_m}')
                 raise ConfigError(msg)
-        check_range(self, 'track_width_m', 0.0, 20.0)
-        check_range(self, 'road_width_m', 0.0, 30.0)
-        check_range(self, 'road_every_blocks', 1, 100)
-        check_range(self, 'block_margin_m', 0.0, 20.0)
+        for name, low, high in (
+                ('track_width_m', 0.0, 20.0), ('road_width_m', 0.0, 30.0),
+                ('road_every_blocks', 1, 100), ('block_margin_m', 0.0, 20.0),
+                ('rooftop_array_probability', 0.0, 1.0), ('trees_per_hectare', 0.0, 500.0),
+                ('terrain_sigma_m', 0.0, 5.0), ('terrain_wavelength_m', 20.0, 10000.0),
+                ('sun_azimuth_deg', -360.0, 360.0), ('sun_elevation_deg', 5.0, 90.0),
+                ('array_sigma_c', 0.0, 20.0), ('module_sigma_c', 0.0, 20.0),
+                ('cell_sigma_c', 0.0, 20.0), ('hot_cell_probability', 0.0, 1.0),
+                ('hot_substring_probability', 0.0, 1.0)):
+            check_range(self, name, low, high)
+        for f in dataclasses.fields(self):  # every temperature: physically plausible deg C
+            if f.name.endswith('_temperature_c'):
+                check_range(self, f.name, -40.0, 120.0)
         if len(self.block_weights) != 4 or min(self.block_weights) < 0 \
                 or sum(self.block_weights) <= 0:
             msg = ('SceneConfig.block_weights must be 4 non-negative weights, '
                    f'got {self.block_weights}')
             raise ConfigError(msg)
-        check_range(self, 'rooftop_array_probability', 0.0, 1.0)
-        check_range(self, 'trees_per_hectare', 0.0, 500.0)
-        check_range(self, 'terrain_sigma_m', 0.0, 5.0)
-        check_range(self, 'terrain_wavelength_m', 20.0, 10000.0)
-        check_range(self, 'sun_azimuth_deg', -360.0, 360.0)
-        check_range(self, 'sun_elevation_deg', 5.0, 90.0)
-        check_range(self, 'panel_temperature_c', -40.0, 120.0)
-        check_range(self, 'hot_cell_probability', 0.0, 1.0)
-        check_range(self, 'hot_substring_probability', 0.0, 1.0)
 
     def to_dict(self) -> dict:
         """JSON-ready dict (nested dataclasses become dicts, tuples lists)."""

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.config import check_range
-from ..core.errors import InputError
+from ..core.errors import ConfigError, InputError
 from ..core.geometry import (
     CameraPose,
     EnuFrame,
@@ -52,12 +52,17 @@ class SensorConfig:
     clock_jitter_s: float = 0.002  # stamp jitter of each stream around its nominal rate
 
     def __post_init__(self) -> None:
-        check_range(self, 'gnss_rate_hz', 0.5, 100.0)
-        check_range(self, 'attitude_rate_hz', 1.0, 1000.0)
-        check_range(self, 'gnss_wander_tau_s', 1.0, 1e6)
-        check_range(self, 'attitude_bias_tau_s', 1.0, 1e6)
-        check_range(self, 'attitude_noise_sigma_deg', 0.0, 20.0)
-        check_range(self, 'clock_jitter_s', 0.0, 0.05)
+        for name, low, high in (
+                ('gnss_rate_hz', 0.5, 100.0), ('attitude_rate_hz', 1.0, 1000.0),
+                ('gnss_wander_tau_s', 1.0, 1e6), ('attitude_bias_tau_s', 1.0, 1e6),
+                ('attitude_noise_sigma_deg', 0.0, 20.0), ('clock_jitter_s', 0.0, 0.05)):
+            check_range(self, name, low, high)
+        for name in ('gnss_offset_sigma_m', 'gnss_wander_sigma_m', 'gnss_noise_sigma_m',
+                     'attitude_bias_sigma_deg'):
+            value = getattr(self, name)
+            if len(value) != 3 or not all(math.isfinite(v) and 0.0 <= v <= 100.0 for v in value):
+                msg = f'SensorConfig.{name} must be 3 values in [0, 100], got {value}'
+                raise ConfigError(msg)
 
     @property
     def gnss_sigma_m(self) -> np.ndarray:

@@ -76,3 +76,17 @@ def test_prior_interpolates_the_streams_at_the_stamp():
         # linear interpolation of a smooth path between 10 Hz fixes: millimetres
         assert np.linalg.norm(prior.pose.position_enu_m - pose.position_enu_m) < 0.02
         assert rotation_angle_deg(prior.pose.enu_from_optical, pose.enu_from_optical) < 0.1
+
+
+def test_invalid_configs_name_the_field():
+    import pytest
+
+    from pv_thermal_matcher.core.errors import ConfigError
+    from pv_thermal_matcher.sim.render import RenderConfig
+
+    with pytest.raises(ConfigError, match='front_overlap'):
+        FlightConfig(front_overlap=1.2)
+    with pytest.raises(ConfigError, match='gnss_noise_sigma_m'):
+        SensorConfig(gnss_noise_sigma_m=(0.1, -1.0, 0.2))
+    with pytest.raises(ConfigError, match='palette'):
+        RenderConfig(palette='rainbow')
