@@ -45,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
                       help='write a rosbag2 folder DIR/survey/ (metadata.yaml + .mcap; default)')
     form.add_argument('--mcap', action='store_true',
                       help='write one .mcap file DIR/survey.mcap instead of a rosbag2 folder')
+    p.add_argument('--zstd', action='store_true',
+                   help='zstd-compress the MCAP chunks (rosbag2\'s default for MCAP)')
     p.add_argument('--no-progress', action='store_true', help='no progress bar')
     return p
 
@@ -85,7 +87,7 @@ def main(args: list[str] | None = None) -> int:
         with tqdm(total=len(survey), unit='img', disable=ns.no_progress,
                   desc='simulate_flight') as bar:
             counts = write_survey_bag(survey, bag, compressed=ns.compressed, single_file=ns.mcap,
-                                      progress=bar)
+                                      zstd=ns.zstd, progress=bar)
         elapsed = time.perf_counter() - t0
     except PvThermalError as exc:
         print(f'simulate_flight: {exc}', file=sys.stderr)

@@ -112,13 +112,15 @@ class SurveyBagWriter:
     ``reorder_window_ns`` (they are buffered briefly and written in log-time order).
 
     ``path``: the rosbag2 folder to create, or with ``single_file`` the ``.mcap`` file. Neither may
-    exist. ``compressed``: images go to /thermal/image_raw/compressed as JPEG.
+    exist. ``compressed``: images go to /thermal/image_raw/compressed as JPEG. ``zstd``: compress
+    the MCAP chunks with zstd, as rosbag2's MCAP storage does by default.
     """
 
     def __init__(self, path: str | Path, *, compressed: bool = False, single_file: bool = False,
                  frame_id: str = 'thermal_optical', gnss_frame_id: str = 'gnss',
-                 world_frame_id: str = 'enu', reorder_window_ns: int = 2 * _NS) -> None:
-        from rosbags.rosbag2 import StoragePlugin, Writer
+                 world_frame_id: str = 'enu', reorder_window_ns: int = 2 * _NS,
+                 zstd: bool = False) -> None:
+        from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
 
         self.path = Path(path)
         if self.path.exists():
@@ -136,6 +138,8 @@ class SurveyBagWriter:
             msg = f'{self._dir} exists already, not overwriting'
             raise BagError(msg)
         self._writer = Writer(self._dir, version=9, storage_plugin=StoragePlugin.MCAP)
+        if zstd:
+            self._writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
         self._writer.open()
         image_topic = TOPIC_IMAGE_COMPRESSED if compressed else TOPIC_IMAGE
         spec = [(image_topic, COMPRESSED_IMAGE if compressed else IMAGE, False),
@@ -279,7 +283,8 @@ def _encode_jpeg(image: np.ndarray, encoding: str, quality: int = 90) -> bytes:
 
 
 def write_survey_bag(survey: Any, path: str | Path, *, compressed: bool = False,
-                     single_file: bool = False, progress: Any = None) -> dict[str, int]:
+                     single_file: bool = False, zstd: bool = False,
+                     progress: Any = None) -> dict[str, int]:
     """Render a :class:`~pv_thermal_matcher.sim.survey.Survey` into a bag, image by image.
 
     Sensor messages are interleaved by time; ``progress`` (e.g. a tqdm bar) gets ``update(1)`` per
@@ -288,7 +293,7 @@ def write_survey_bag(survey: Any, path: str | Path, *, compressed: bool = False,
     fixes = sensors.gnss_fixes()
     attitudes = sensors.attitudes()
     gi = ai = 0
-    with SurveyBagWriter(path, compressed=compressed, single_file=single_file) as w:
+    with SurveyBagWriter(path, compressed=compressed, single_file=single_file, zstd=zstd) as w:
         for frame in survey.frames():
             horizon = frame.stamp_ns + _NS  # keep the sensors a second ahead of the images
             while gi < len(fixes) and fixes[gi].stamp_ns <= horizon:

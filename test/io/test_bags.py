@@ -139,6 +139,21 @@ def test_truncated_mcap_reads_up_to_the_break(raw_bag, tmp_path):
     assert len(list(iter_bag(cut, allow_truncated=True))) == len(msgs)
 
 
+def test_zstd_chunked_bag_reads_back_also_when_truncated(survey, tmp_path):
+    path = tmp_path / 'z.mcap'
+    counts = write_survey_bag(survey, path, single_file=True, zstd=True)
+    from mcap.reader import make_reader
+
+    with open(path, 'rb') as f:
+        chunks = make_reader(f).get_summary().chunk_indexes
+    assert {c.compression for c in chunks} == {'zstd'}
+    assert sum(1 for _ in iter_bag(path)) == sum(counts.values())
+    cut = tmp_path / 'zcut.mcap'
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    reader = BagReader(cut)
+    assert 0 < sum(1 for _ in reader) < sum(counts.values()) and reader.truncated
+
+
 def test_missing_topics_are_named(tmp_path, raw_bag):
     path, _ = raw_bag
     assert require_topics(path)[TOPIC_GNSS] == NAV_SAT_FIX
