@@ -14,10 +14,14 @@ every method runs in its own subprocess, one after the other, so wall time and p
 Each run's ``cameras.csv`` / ``tie_points.csv`` is scored by the same ``evaluate``; the printed
 table holds images aligned, tie points total and used, pair precision, camera error vs truth
 (absolute, offset removed, after a similarity), RMS adjustment vs GNSS (the paper's metric), wall
-time per image and peak memory. ``--report`` writes the HTML report of ``ours`` with the table.
+wall and CPU time per image and peak memory; the HTML report of ``ours`` (with the table) goes
+beside it. A recorded survey with truth is taken with ``--bag BAG --truth DIR --name NAME``.
 
     nice -n 10 .venv/bin/python bench/bench_peers.py --surveys default utility -o out/bench_peers
     nice -n 10 .venv/bin/python bench/bench_peers.py --surveys large -o out/bench_peers_1000
+    # rescore / re-report without running again, or rerun only some methods:
+    .venv/bin/python bench/bench_peers.py -o out/bench_peers --reuse --fresh ours sift \
+        --docs-example docs/report_example
 
 The 1000-image survey (``large``) takes long (COLMAP alone: hours): it runs only when named.
 """
@@ -269,10 +273,12 @@ def gnss_row(truth: Path, survey_dir: Path, images: int) -> dict[str, object]:
 
 def bench_survey(name: str, out: Path, methods: Sequence[str], *, seed: int,
                  colmap_max_runtime_s: int, reuse: bool, report: bool,
-                 fresh: Sequence[str] = ()) -> list[dict]:
+                 fresh: Sequence[str] = (), docs_example: Path | None = None,
+                 given: tuple[Path, Path] | None = None) -> list[dict]:
+    """Run, score and tabulate every method on one survey (``given``: its bag and truth)."""
     survey_dir = out / name
     survey_dir.mkdir(parents=True, exist_ok=True)
-    bag, truth = simulate(name, survey_dir, seed, survey_dir / 'logs' / 'simulate.log')
+    bag, truth = given or simulate(name, survey_dir, seed, survey_dir / 'logs' / 'simulate.log')
     images = sum(1 for line in (truth / 'cameras.csv').read_text().splitlines()[1:] if line)
     rows = [gnss_row(truth, survey_dir, images)]
     for method in methods:
@@ -281,20 +287,29 @@ def bench_survey(name: str, out: Path, methods: Sequence[str], *, seed: int,
                                reuse and method not in fresh))
         print(f'[{name}] {method}: {rows[-1]["wall s/image"]} s/image, '
               f'{rows[-1]["peak MB"]} MB', flush=True)
-    sim_args = ' '.join([*SURVEYS[name], '--seed', str(seed)])
-    text = (f'Survey {name!r}: {images} images (simulate_flight {sim_args}); every method in its '
+    origin = (f'bag {bag}' if given else
+              f'simulate_flight {" ".join([*SURVEYS[name], "--seed", str(seed)])}')
+    text = (f'Survey {name!r}: {images} images ({origin}); every method in its '
             f'own process, one after the other, on this machine ({os.cpu_count()} cores)\n\n'
             f'{format_table(rows)}\n\n{NOTES}\n')
     print('\n' + text, flush=True)
     (survey_dir / 'comparison.md').write_text(text + '\n' + PAPER_ROWS + '\n')
     (survey_dir / 'comparison.json').write_text(json.dumps(rows, indent=2) + '\n')
-    if report and (survey_dir / 'runs' / 'ours' / 'cameras.csv').is_file():
+    ours = survey_dir / 'runs' / 'ours'
+    if report and (ours / 'cameras.csv').is_file():
         from pv_thermal_matcher.io.report import write_report
 
-        write_report(survey_dir / 'runs' / 'ours', survey_dir / 'report.html', comparison=rows,
-                     truth_dir=truth, title=f'pv_thermal_matcher on the {name} survey',
-                     png_dir=survey_dir / 'report_png')
+        title = f'pv_thermal_matcher on the {name} survey ({images} images)'
+        write_report(ours, survey_dir / 'report.html', comparison=rows, truth_dir=truth,
+                     title=title, png_dir=survey_dir / 'report_png')
         print(f'[{name}] report: {survey_dir / "report.html"}', flush=True)
+        if docs_example is not None:
+            # The repository's example: PNGs linked, not embedded, plus a Markdown twin.
+            write_report(ours, docs_example / 'report.html', comparison=rows, truth_dir=truth,
+                         title=title, png_dir=docs_example, embed=False,
+                         markdown=docs_example / 'README.md')
+            (docs_example / 'comparison.md').write_text(text + '\n' + PAPER_ROWS + '\n')
+            print(f'[{name}] example report: {docs_example}', flush=True)
     return rows
 
 
@@ -303,6 +318,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('-o', '--output', type=Path, default=Path('out/bench_peers'))
     parser.add_argument('--surveys', nargs='+', default=['default', 'utility'],
                         choices=sorted(SURVEYS), help='named surveys (large = 1000 images)')
+    parser.add_argument('--bag', type=Path, default=None,
+                        help='take this survey bag instead of simulating (needs --truth)')
+    parser.add_argument('--truth', type=Path, default=None, help='the bag\'s truth folder')
+    parser.add_argument('--name', default='given', help='name of the --bag survey')
     parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=METHODS)
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--colmap-max-runtime-s', type=int, default=-1,
@@ -312,14 +331,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--fresh', nargs='+', default=[], choices=METHODS,
                         help='with --reuse: run these methods again anyway')
     parser.add_argument('--no-report', action='store_true', help='no HTML report')
+    parser.add_argument('--docs-example', type=Path, default=None, metavar='DIR',
+                        help='also write the default survey\'s report into DIR with linked '
+                             'PNGs and a README.md (docs/report_example)')
     ns = parser.parse_args(argv)
     methods = list(ns.methods)
     if 'colmap_on_ours' in methods and 'ours' not in methods and not ns.reuse:
         methods.insert(0, 'ours')
+    if ns.bag is not None:
+        if ns.truth is None:
+            parser.error('--bag needs --truth (the simulator\'s truth folder)')
+        bench_survey(ns.name, ns.output, methods, seed=ns.seed,
+                     colmap_max_runtime_s=ns.colmap_max_runtime_s, reuse=ns.reuse,
+                     report=not ns.no_report, fresh=ns.fresh, given=(ns.bag, ns.truth))
+        return 0
     for name in ns.surveys:
         bench_survey(name, ns.output, methods, seed=ns.seed,
                      colmap_max_runtime_s=ns.colmap_max_runtime_s, reuse=ns.reuse,
-                     report=not ns.no_report, fresh=ns.fresh)
+                     report=not ns.no_report, fresh=ns.fresh,
+                     docs_example=ns.docs_example if name == 'default' else None)
     return 0
 
 

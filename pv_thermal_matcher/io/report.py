@@ -537,9 +537,11 @@ def stage_tables(run: RunData) -> tuple[dict[str, object], list[dict[str, object
     timings = []
     for key, label in (*TIMING_COLUMNS, ('time_total_ms', 'total')):
         values = np.array([r[key] for r in stats], dtype=float)
-        timings.append({'stage': label, 'p50 (ms)': float(np.percentile(values, 50)),
-                        'p95 (ms)': float(np.percentile(values, 95)),
-                        'max (ms)': float(values.max()), 'mean (ms)': float(values.mean())})
+        timings.append({'stage': label,
+                        'p50 (ms)': round(float(np.percentile(values, 50)), 1),
+                        'p95 (ms)': round(float(np.percentile(values, 95)), 1),
+                        'max (ms)': round(float(values.max()), 1),
+                        'mean (ms)': round(float(values.mean()), 1)})
     return rejections, timings
 
 
@@ -637,7 +639,8 @@ def write_report(run_dir: str | Path, out_html: str | Path, *,
     numbers = run_numbers(run, tri, truth)
     figures: list[tuple[str, str, bytes | None]] = [
         ('trajectory', 'Flight trajectory: GNSS prior (grey x), adjusted cameras (blue), truth '
-         '(green +) when known; red circles are images that were not aligned.',
+         '(green +) when known, and the adjustment from GNSS to adjusted as magnified purple '
+         'arrows; red circles are images that were not aligned.',
          figure_trajectory(run, truth)),
         ('adjustment', 'Adjusted minus GNSS camera positions per image (east, north, up) and '
          'their distribution: the paper\'s "RMS of adjusted values of positions".',
@@ -652,20 +655,16 @@ def write_report(run_dir: str | Path, out_html: str | Path, *,
         ('timings', 'Processing time per image by stage, and the distribution of the total.',
          figure_timings(run)),
     ]
+    # Pictures first (people look before they read), the detailed tables after them.
     parts = [f'<h1>{html.escape(title or f"Run report: {Path(run_dir).name}")}</h1>',
              '<h2>Numbers</h2>', _kv_table(numbers)]
-    if run.summary:
-        parts += ['<h2>Run summary (summary.json)</h2>', _kv_table(run.summary)]
-    rejections, timings = stage_tables(run)
-    if rejections:
-        parts += ['<h2>Matches rejected per criterion (all images)</h2>', _kv_table(rejections),
-                  '<h2>Time per image by stage</h2>', html_table(timings)]
     if comparison:
         parts += ['<h2>Comparison with the peers (same survey, same machine, one run)</h2>',
                   html_table(comparison)]
     if png_dir is not None:
         Path(png_dir).mkdir(parents=True, exist_ok=True)
     shown = [(name, caption, png) for name, caption, png in figures if png is not None]
+    parts.append('<h2>Pictures</h2>')
     for name, caption, png in shown:
         if png_dir is not None:
             (Path(png_dir) / f'{name}.png').write_bytes(png)
@@ -673,6 +672,12 @@ def write_report(run_dir: str | Path, out_html: str | Path, *,
                else _relative(Path(png_dir) / f'{name}.png', Path(out_html).parent))
         parts.append(f'<figure><img alt="{name}" src="{html.escape(src)}">'
                      f'<figcaption>{html.escape(caption)}</figcaption></figure>')
+    rejections, timings = stage_tables(run)
+    if rejections:
+        parts += ['<h2>Matches rejected per criterion (all images)</h2>', _kv_table(rejections),
+                  '<h2>Time per image by stage</h2>', html_table(timings)]
+    if run.summary:
+        parts += ['<h2>Run summary (summary.json)</h2>', _kv_table(run.summary)]
     if markdown is not None:
         _write_markdown(Path(markdown), title or f'Run report: {Path(run_dir).name}', numbers,
                         comparison, [(n, c, Path(png_dir) / f'{n}.png') for n, c, _ in shown])
