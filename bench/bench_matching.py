@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv is None:
         _single_threaded()
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('--surveys', nargs='+', default=['default', 'utility'])
+    parser.add_argument('--surveys', nargs='*', default=['default', 'utility'])
     parser.add_argument('--modes', nargs='+', default=['ours', 'sift'], choices=sorted(MODES))
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--strips', type=int, default=None)

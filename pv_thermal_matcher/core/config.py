@@ -196,6 +196,9 @@ class MatchConfig:
     search_radius_min_px: float = 24.0
     search_radius_max_px: float = 96.0
     align_scale: float = 0.5  # coarse alignment on a downsampled image
+    # A pair whose best alignment beats the best one a gate or more away by less than this
+    # (correlation units) is ambiguous (pure repetition in the overlap) and not matched.
+    align_margin_min: float = 0.01
     gate_radius_px: float = 8.0  # descriptor search radius after the coarse alignment
     line_angle_gate_deg: float = 5.0  # platform.md: 5 deg gate on predicted orientation
     point_ratio: float = 0.85  # ratio test among the candidates inside the gate
@@ -222,6 +225,7 @@ class MatchConfig:
         check_range(self, 'search_radius_min_px', 0.0)
         check_range(self, 'search_radius_max_px', 1.0)
         check_range(self, 'align_scale', 0.1, 1.0)
+        check_range(self, 'align_margin_min', 0.0, 1.0)
         check_range(self, 'gate_radius_px', 0.5, 200.0)
         check_range(self, 'line_angle_gate_deg', 0.1, 90.0)
         check_range(self, 'point_ratio', 0.0, 1.0, low_open=True)

@@ -21,6 +21,7 @@ whole-row shifts (platform.md: 4 % correct). The prior geometry resolves it:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -164,7 +165,7 @@ def predicted_mapping(pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: Came
 
 
 def _tiled_correlation(warped: np.ndarray, valid: np.ndarray, b: np.ndarray, r: int,
-                       tiles: int) -> np.ndarray | None:
+                       tiles: int, valid_min: float = 0.5) -> np.ndarray | None:
     """Mean over tiles of the zero-mean normalised correlation surfaces (2r+1, 2r+1).
 
     A tall object (a tree, a building) moves by metres of parallax against the ground; in one
@@ -179,9 +180,13 @@ def _tiled_correlation(warped: np.ndarray, valid: np.ndarray, b: np.ndarray, r: 
     xs = np.linspace(0, w, tiles + 1).astype(int)
     for y0, y1 in zip(ys[:-1], ys[1:]):
         for x0, x1 in zip(xs[:-1], xs[1:]):
-            if valid[y0:y1, x0:x1].mean() < 0.9:
+            tile_valid = valid[y0:y1, x0:x1] > 0
+            if tile_valid.mean() < valid_min:
                 continue
-            templ = warped[y0:y1, x0:x1]
+            templ = warped[y0:y1, x0:x1].copy()
+            # Outside a's warped footprint: the tile's own mean, which adds nothing to the
+            # zero-mean correlation (rotated pairs at strip ends keep their partial tiles).
+            templ[~tile_valid] = float(templ[tile_valid].mean())
             if templ.std() < 2.0:
                 continue
             win = search[y0:y1 + 2 * r, x0:x1 + 2 * r]
@@ -370,6 +375,11 @@ def match_pair(a_points: PointFeatures, a_lines: LineFeatures, a_small: np.ndarr
     radius = min(config.search_radius_max_px, max(config.search_radius_min_px, 3.0 * sigma_px))
     shift, score, margin = coarse_shift(a_small, b_small, h0, radius, sigma_px,
                                         config.align_scale, excl_px=2.0 * config.gate_radius_px)
+    if margin < config.align_margin_min:
+        # Repetition: another shift aligns the images about as well; no match is safer than
+        # a whole pair one module off (its ties would spread through the tracks).
+        return dataclasses.replace(PairMatches.empty(h0), shift_px=shift, align_score=score,
+                                   align_margin=margin)
     h1 = _shifted(h0, shift)
     wide = 1.5 * config.gate_radius_px
     p1 = match_points(a_points, b_points, h1, wide, config)
