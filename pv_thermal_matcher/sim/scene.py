@@ -127,6 +127,8 @@ class SceneConfig:
     hot_cell_excess_c: tuple[float, float] = (8.0, 25.0)
     hot_substring_probability: float = 0.01  # per module: one third of the module warmer
     hot_substring_excess_c: tuple[float, float] = (3.0, 8.0)
+    open_string_probability: float = 0.01  # per table: a disconnected string, all modules warmer
+    open_string_excess_c: tuple[float, float] = (3.0, 6.0)
     frame_temperature_c: float = 42.0  # frames read cooler (aluminium, low emissivity)
     soil_temperature_c: float = 40.0
     grass_temperature_c: float = 31.0
@@ -154,7 +156,7 @@ class SceneConfig:
                 ('sun_azimuth_deg', -360.0, 360.0), ('sun_elevation_deg', 5.0, 90.0),
                 ('array_sigma_c', 0.0, 20.0), ('module_sigma_c', 0.0, 20.0),
                 ('cell_sigma_c', 0.0, 20.0), ('hot_cell_probability', 0.0, 1.0),
-                ('hot_substring_probability', 0.0, 1.0)):
+                ('hot_substring_probability', 0.0, 1.0), ('open_string_probability', 0.0, 1.0)):
             check_range(self, name, low, high)
         for f in dataclasses.fields(self):  # every temperature: physically plausible deg C
             if f.name.endswith('_temperature_c'):

@@ -4,9 +4,10 @@ Sunny-day values (paper 2.1: PV panels generally above 60 deg C, the background 
 
 * panels: per-array and per-module offsets (a seeded hash of the module's index, so the station
   is a pure function of SceneConfig + seed), faint cell-to-cell spread and cell lines, hot cells
-  and hot substrings (bypass diodes) on a few modules, warmer towards the top of each table,
-  cooler at oblique view (sky reflection), and module frames (cooler) and gaps (the shaded ground)
-  blended by their coverage of the pixel footprint, so they do not alias;
+  and hot substrings (bypass diodes) on a few modules, whole warmer tables (open strings), warmer
+  towards the top of each table, cooler at oblique view (sky reflection), and module frames
+  (cooler) and gaps (the shaded ground) blended by their coverage of the pixel footprint, so they
+  do not alias;
 * ground: grass / bare soil by a land-cover texture, gravel service tracks and concrete roads on
   the block borders, all with multi-scale texture that never repeats visibly, and cool panel
   shadows (a shadow ray towards the sun);
@@ -200,6 +201,14 @@ class ThermalModel:
                 return hash_uniform(seed, uniq, np.int64(salt))[inv]
 
             mod_t = arr.temperature_c + cfg.module_sigma_c * _gauss(rnd(1), rnd(2))
+            # open strings: a whole table runs warmer (no current flows), a common survey finding
+            tkey = mkey >> 8
+            t_uniq, t_inv = np.unique(tkey, return_inverse=True)
+            open_string = hash_uniform(seed, t_uniq, np.int64(11))[t_inv] \
+                < cfg.open_string_probability
+            lo_o, hi_o = cfg.open_string_excess_c
+            mod_t = mod_t + open_string * (lo_o + (hi_o - lo_o)
+                                           * hash_uniform(seed, t_uniq, np.int64(12))[t_inv])
             # position inside the module (metres): along the row u, up the slope v
             tp = g.table_length_m + g.table_gap_m
             u = hits.x_m[pan][m] - table[m] * tp - col[m] * (g.module_width_m + g.module_gap_m)
