@@ -9,7 +9,6 @@ SIGKILL leaves an MCAP log whose complete chunks hold every published TiePointAr
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -158,26 +157,41 @@ def test_invalid_parameter_is_refused_with_its_reason(tmp_path):
     assert 'SyncConfig.gnss_tolerance_s must be > 0.0, got -1.0' in out.stderr
 
 
-@pytest.mark.timeout(60)
-def test_sigint_finalises_the_log_and_refuses_to_overwrite(tmp_path):
-    log_path = tmp_path / 'quiet.mcap'
+@pytest.mark.timeout(120)
+def test_sigint_refines_finalises_the_log_and_it_is_never_overwritten(bag, tmp_path):
+    log_path = tmp_path / 'run.mcap'
     node = _spawn('pv_thermal_matcher.cli.matcher_node',
-                  ['--ros-args', '-p', f'mcap_log_path:={log_path}',
-                   '-p', 'diagnostics_period_s:=0.2'], DOMAIN_SHUTDOWN, tmp_path / 'node.log')
+                  ['--ros-args', '-p', f'mcap_log_path:={log_path}', '-p', 'queue_size:=100',
+                   '-p', 'sensor_qos:=reliable'], DOMAIN_SHUTDOWN, tmp_path / 'node.log')
+    replay = None
     try:
-        deadline = time.monotonic() + 40
-        while time.monotonic() < deadline and (not log_path.exists()
-                                               or log_path.stat().st_size < 200):
-            time.sleep(0.1)  # the first diagnostics were logged: the node is up
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not log_path.exists():
+            time.sleep(0.1)
+        replay = _spawn('pv_thermal_matcher.cli.replay_bag',
+                        [str(bag.path), '--rate', '4', '--duration', '6',
+                         '--wait-for-subscribers', '20'], DOMAIN_SHUTDOWN, tmp_path / 'rp.log')
+
+        def arrays() -> int:  # the log is readable while it is written
+            return sum(m.topic == '/matcher/tie_points' for m in read_mcap_log(log_path)[0])
+
+        assert replay.wait(timeout=30) == 0
+        while time.monotonic() < deadline and arrays() < 3:
+            time.sleep(0.2)
+        assert arrays() >= 3  # of the ~5 images in the 6 s played
         node.send_signal(signal.SIGINT)
-        assert node.wait(timeout=30) == 0, (tmp_path / 'node.log').read_text()
+        assert node.wait(timeout=60) == 0, (tmp_path / 'node.log').read_text()
     finally:
+        if replay is not None:
+            _stop(replay)
         _stop(node)
     logged, complete = read_mcap_log(log_path)
-    assert complete and any(m.topic == '/diagnostics' for m in logged)
+    assert complete
+    topics = {m.topic for m in logged}
+    assert {'/matcher/final/tie_points', '/matcher/final/trajectory', '/diagnostics'} <= topics
     again = subprocess.run([sys.executable, '-m', 'pv_thermal_matcher.cli.matcher_node',
                             '--ros-args', '-p', f'mcap_log_path:={log_path}'],
                            env=loopback_env(DOMAIN_SHUTDOWN), capture_output=True, text=True,
                            timeout=50)
     assert again.returncode != 0 and 'exists already' in again.stderr + again.stdout
-    assert os.path.getsize(log_path) > 0
+    assert read_mcap_log(log_path)[1]  # untouched
