@@ -242,10 +242,14 @@ class MatcherNode(Node):
                    exc: BaseException | None) -> None:
         try:
             if result is None:
-                self._errors['pipeline_error'] += 1
                 kind = 'pipeline_error' if isinstance(exc, PvThermalError) else 'pipeline_bug'
+                self._errors[kind] += 1
                 self._throttled_error(kind, f'frame {item.frame.stamp_ns} ns failed: {exc!r}')
                 return
+            if result.stats.error:  # the pipeline isolated a failure: outputs still go out
+                self._errors['frame_error'] += 1
+                self._throttled_error('frame_error', f'frame {result.stamp_ns} ns: '
+                                                     f'{result.stats.error}')
             if not self._origin_logged:
                 self._log_origin()
             result.stats.queue_length = item.queue_length
@@ -302,14 +306,19 @@ class MatcherNode(Node):
                                                 f'{origin.longitude_deg:.9f} '
                                                 f'{origin.altitude_m:.3f}')
         values.update({f'dropped.{k}': v for k, v in sorted(drops.items())})
-        values.update({f'errors.{k}': v for k, v in sorted(self._errors.items())})
+        errors = dict(self._errors)  # one C-level copy: the worker thread may add a key
+        values.update({f'errors.{k}': v for k, v in sorted(errors.items())})
         return values
 
     def _publish_diagnostics(self) -> None:
         values = self.status()
         dropped = values['dropped_total']
-        if self._errors:
-            level, message = DIAG_ERROR, f'{sum(self._errors.values())} frames failed'
+        errors = dict(self._errors)
+        bugs = errors.get('pipeline_bug', 0) + errors.get('publish_error', 0)
+        if bugs:
+            level, message = DIAG_ERROR, f'{bugs} frames hit an unexpected error'
+        elif errors:
+            level, message = DIAG_WARN, f'{sum(errors.values())} frames failed'
         elif dropped > self._last_dropped:
             level, message = DIAG_WARN, f'{dropped - self._last_dropped} inputs dropped recently'
         else:
