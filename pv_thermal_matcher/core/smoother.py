@@ -16,9 +16,16 @@ Design (bounded cost per image, accuracy of a batch adjustment at the end):
 4. The paper's post-adjustment criterion (2.2.3) after every adjustment: observations whose
    residual exceeds 3 x RMSE against the adjusted solution are rejected (iterated, as the RMSE
    shrinks once gross errors are out), counted, and their tie points updated.
-5. ``refine()``: a global batch LM over all images and tie points from the incremental
-   solution, then the same rejection and a final solve: the accuracy of batch LM on the same
-   tie points, because it is batch LM.
+5. ``refine()``: a global batch LM over all images from the incremental solution, on the
+   best-observed tie points (the longest tracks until every image has
+   ``refine_tie_points_per_image``), then the same rejection and a final solve; every other
+   tie point is triangulated again at the adjusted poses and judged by the same criterion.
+   ``batch_adjust()`` is batch LM from the priors on the same tie points, the reference.
+
+GNSS errors are correlated in time (metres of offset, a slow wander): consecutive fixes differ by
+little more than their white noise, so a window gets robust factors on the differences of its
+images' positions (without them a window's scale drifted, 4 m after 100 images); attitude
+errors are correlated too, so the attitude prior is a weak regulariser (``attitude_sigma_scale``).
 
 GNSS enters as ``GPSFactor`` (translation in the world frame; ``PriorFactorPose3`` would put the
 sigma in the body frame) and attitude as ``PoseRotationPrior3D``. Every tie point has a weak
@@ -276,7 +283,8 @@ class Smoother:
             cam = self._cams[ci]
             raw = np.array([[o.u_px, o.v_px] for o in obs], dtype=np.float64)
             uv = raw
-            if cam.intrinsics.distortion:
+            distorted = bool(cam.intrinsics.distortion)
+            if distorted:
                 k = cam.intrinsics.matrix
                 uv = cv2.undistortPoints(raw.reshape(-1, 1, 2), k,
                                          np.asarray(cam.intrinsics.distortion), P=k).reshape(-1, 2)
@@ -289,8 +297,10 @@ class Smoother:
                     up.dropped_observations += 1
                     continue
                 t.cams.append(ci)
-                t.uv.append((float(u[0]), float(u[1])))
-                t.raw.append((float(r[0]), float(r[1])))
+                raw_uv = (float(r[0]), float(r[1]))
+                # Without distortion both are the same pixel: share the tuple (memory at scale).
+                t.uv.append((float(u[0]), float(u[1])) if distorted else raw_uv)
+                t.raw.append(raw_uv)
                 t.active.append(True)
                 cam.tracks.append(tid)
                 touched.add(tid)
@@ -452,8 +462,8 @@ class Smoother:
                     resolve=False, increments=True)
 
     def refine(self) -> SmootherUpdate:
-        """Global batch LM over every image and tie point, from the incremental solution, with
-        the post-adjustment rejection; ``rejected_by_stamp`` tells which images lost what."""
+        """Global batch LM over every image, from the incremental solution, with the
+        post-adjustment rejection; ``rejected_by_stamp`` tells which images lost what."""
         t0 = time.perf_counter()
         up = SmootherUpdate()
         # The window rejections were made against partial solutions: judge every observation
@@ -462,10 +472,7 @@ class Smoother:
             t.active = [True] * len(t.cams)
         # Tracks that could not be triangulated early may have enough aligned views now.
         self._triangulate([tid for tid, t in self._tracks.items() if t.point is None], up)
-        tids = sorted(tid for tid, t in self._tracks.items() if t.point is not None)
-        free = sorted({ci for tid in tids for ci in self._tracks[tid].active_cams()})
-        self._solve(free, tids, up, wide=False, max_iterations=self.config.global_max_iterations,
-                    resolve=True, increments=self.config.gnss_increments_in_refinement)
+        self._global(up, wide=False)
         up.time_ms = (time.perf_counter() - t0) * 1e3
         return up
 
@@ -483,12 +490,43 @@ class Smoother:
             t.point = None
             t.active = [True] * len(t.cams)
         self._triangulate(list(self._tracks), up)
-        tids = sorted(tid for tid, t in self._tracks.items() if t.point is not None)
-        free = sorted({ci for tid in tids for ci in self._tracks[tid].active_cams()})
-        self._solve(free, tids, up, wide=True, max_iterations=self.config.global_max_iterations,
-                    resolve=True, increments=self.config.gnss_increments_in_refinement)
+        self._global(up, wide=True)
         up.time_ms = (time.perf_counter() - t0) * 1e3
         return up
+
+    def _global(self, up: SmootherUpdate, *, wide: bool) -> None:
+        """The global solve on the best-observed tie points (``refine_tie_points_per_image``
+        per image: memory and time stay bounded at thousands of images), then every other tie
+        point triangulated again at the adjusted poses and judged by the same criterion."""
+        cfg = self.config
+        tids = sorted(tid for tid, t in self._tracks.items() if t.point is not None)
+        chosen = self._select(tids, cfg.refine_tie_points_per_image)
+        free = sorted({ci for tid in chosen for ci in self._tracks[tid].active_cams()})
+        self._solve(free, chosen, up, wide=wide, max_iterations=cfg.global_max_iterations,
+                    resolve=True, increments=cfg.gnss_increments_in_refinement)
+        picked = set(chosen)
+        rest = [tid for tid in tids if tid not in picked]
+        for tid in rest:
+            self._tracks[tid].point = None
+        self._triangulate(rest, up)
+        pairs = [(tid, k) for tid in rest if self._tracks[tid].point is not None
+                 for k, a in enumerate(self._tracks[tid].active) if a]
+        if pairs:
+            self._reject(pairs, up)
+        self._update_aligned(range(len(self._cams)))
+
+    def _select(self, tids: list[int], per_image: int) -> list[int]:
+        """Tracks, longest first, until every image has ``per_image`` observations (0: all)."""
+        if per_image <= 0:
+            return tids
+        count = np.zeros(len(self._cams), dtype=np.int64)
+        chosen = []
+        for tid in sorted(tids, key=lambda j: (-sum(self._tracks[j].active), j)):
+            cams = self._tracks[tid].active_cams()
+            if any(count[c] < per_image for c in cams):
+                chosen.append(tid)
+                count[cams] += 1
+        return sorted(chosen)
 
     def _build(self, free: list[int], tids: list[int], *, wide: bool, increments: bool
                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[tuple[int, int]]]:
