@@ -126,6 +126,8 @@ class Frontend:
         except Exception as exc:  # the contract: a bad frame is a counted drop, never a raise
             stats.error = f'{type(exc).__name__}: {exc}'
             observations = []
+            if stats.stamp_ns not in self._window:
+                self._tracks.forget(stats.stamp_ns)
         stats.tie_observations = sum(1 for o in observations if o.stamp_ns == stats.stamp_ns)
         stats.time_total_ms = self._ms(t_start)
         return FrontendOutput(stats.stamp_ns, stats, tuple(observations))
@@ -235,6 +237,7 @@ class Frontend:
                        sigma_px=sigma, config=cfg.matching)
         stats.time_matching_ms += self._ms(t0)
         t0 = self._clock()
+        nstats.matched = not m.align_margin < mc.align_margin_min  # ambiguous: not matched
         nstats.candidate_line_matches = len(m.lines)
         nstats.candidate_point_matches = len(m.points)
         stats.candidate_matches += len(m.lines) + len(m.points)
