@@ -149,3 +149,17 @@ def test_existing_outputs_are_never_overwritten(tmp_path, run):
     shutil.copytree(out, copy)
     with pytest.raises(BagError, match='not overwriting'):
         process_bag(SAMPLE / 'survey', copy, max_images=2, progress=False)
+
+
+def test_the_node_parameter_file_configures_the_bag_processor(tmp_path):
+    from pv_thermal_matcher.cli.process_bag import _configs, load_params
+    from pv_thermal_matcher.core.errors import ConfigError
+
+    repo = Path(__file__).resolve().parents[2]
+    values = load_params(repo / 'config' / 'matcher.yaml')
+    pipeline, sync = _configs({**values, 'smoother.window_images': 2, 'sync.max_wait_s': 1.5})
+    assert pipeline.smoother.window_images == 2 and sync.max_wait_s == 1.5
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('matcher_node:\n  ros__parameters:\n    smoother.no_such_field: 1\n')
+    with pytest.raises(ConfigError, match='no_such_field'):
+        _configs(load_params(bad))
