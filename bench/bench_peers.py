@@ -305,9 +305,13 @@ def bench_survey(name: str, out: Path, methods: Sequence[str], *, seed: int,
         print(f'[{name}] report: {survey_dir / "report.html"}', flush=True)
         if docs_example is not None:
             # The repository's example: PNGs linked, not embedded, plus a Markdown twin.
+            note = (f'Made by `bench/bench_peers.py --docs-example` on '
+                    f'{time.strftime("%Y-%m-%d")}. {text.splitlines()[0]}. The table with its '
+                    'notes and the paper\'s Table 2 is in comparison.md; report.html is the same '
+                    'report as a web page.')
             write_report(ours, docs_example / 'report.html', comparison=rows, truth_dir=truth,
                          title=title, png_dir=docs_example, embed=False,
-                         markdown=docs_example / 'README.md')
+                         markdown=docs_example / 'README.md', note=note)
             (docs_example / 'comparison.md').write_text(text + '\n' + PAPER_ROWS + '\n')
             print(f'[{name}] example report: {docs_example}', flush=True)
     return rows

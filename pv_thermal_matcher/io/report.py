@@ -588,11 +588,11 @@ def markdown_table(rows: Sequence[Mapping[str, object]]) -> str:
     return '\n'.join(lines)
 
 
-def _write_markdown(path: Path, title: str, numbers: Mapping[str, object],
+def _write_markdown(path: Path, title: str, note: str, numbers: Mapping[str, object],
                     comparison: Sequence[Mapping[str, object]] | None,
                     figures: Sequence[tuple[str, str, Path]]) -> None:
-    parts = [f'# {title}', '', markdown_table([{'quantity': k, 'value': v}
-                                                 for k, v in numbers.items()]), '']
+    rows = [{'quantity': k, 'value': v} for k, v in numbers.items()]
+    parts = [f'# {title}', '', *([note, ''] if note else []), markdown_table(rows), '']
     if comparison:
         parts += ['## Comparison with the peers (same survey, same machine, one run)', '',
                   markdown_table(comparison), '']
@@ -620,13 +620,14 @@ def write_report(run_dir: str | Path, out_html: str | Path, *,
                  truth_dir: str | Path | None = None, title: str | None = None,
                  intrinsics: CameraIntrinsics | None = None,
                  png_dir: str | Path | None = None, embed: bool = True,
-                 markdown: str | Path | None = None) -> dict[str, object]:
+                 markdown: str | Path | None = None, note: str = '') -> dict[str, object]:
     """Write the HTML report of ``run_dir`` to ``out_html``; returns the headline numbers.
 
     ``comparison``: rows of the side-by-side table (one mapping per method, same keys).
     ``png_dir``: also save each figure there as ``<name>.png``; with ``embed=False`` the HTML
     links those files instead of embedding them (smaller, for a repository). ``markdown``: also
     write a Markdown twin that links the PNGs (renders on code hosts; needs ``png_dir``).
+    ``note``: a paragraph under the title (how the run was made).
     """
     if (markdown is not None or not embed) and png_dir is None:
         msg = 'write_report: markdown output and embed=False need png_dir'
@@ -656,8 +657,10 @@ def write_report(run_dir: str | Path, out_html: str | Path, *,
          figure_timings(run)),
     ]
     # Pictures first (people look before they read), the detailed tables after them.
-    parts = [f'<h1>{html.escape(title or f"Run report: {Path(run_dir).name}")}</h1>',
-             '<h2>Numbers</h2>', _kv_table(numbers)]
+    parts = [f'<h1>{html.escape(title or f"Run report: {Path(run_dir).name}")}</h1>']
+    if note:
+        parts.append(f'<p>{html.escape(note)}</p>')
+    parts += ['<h2>Numbers</h2>', _kv_table(numbers)]
     if comparison:
         parts += ['<h2>Comparison with the peers (same survey, same machine, one run)</h2>',
                   html_table(comparison)]
@@ -679,8 +682,9 @@ def write_report(run_dir: str | Path, out_html: str | Path, *,
     if run.summary:
         parts += ['<h2>Run summary (summary.json)</h2>', _kv_table(run.summary)]
     if markdown is not None:
-        _write_markdown(Path(markdown), title or f'Run report: {Path(run_dir).name}', numbers,
-                        comparison, [(n, c, Path(png_dir) / f'{n}.png') for n, c, _ in shown])
+        _write_markdown(Path(markdown), title or f'Run report: {Path(run_dir).name}', note,
+                        numbers, comparison,
+                        [(n, c, Path(png_dir) / f'{n}.png') for n, c, _ in shown])
     doc = ('<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
            f'<title>{html.escape(title or "pv_thermal_matcher report")}</title>'
            f'<style>{_CSS}</style></head><body>\n' + '\n'.join(parts) + '\n</body></html>\n')
