@@ -2,11 +2,11 @@
 
 Everything lives in the local ENU frame (metres). The bare ground is a gentle terrain
 (``terrain_sigma_m``, default 0.5 m std over ~160 m wavelengths) around up = 0;
-``Scene.mean_ground_height_m`` is its mean over the extent (the paper's H_average). The station is
-laid out on a grid of blocks in a *site frame* rotated so that the rows run along its first axis
-(``row_azimuth_deg`` is the direction the tilted panels face, clockwise from north; 180 =
-south-facing rows that run east-west); the block under the extent's centre is always PV. Each
-block is one of:
+``Scene.mean_ground_height_m`` is its mean over the extent (``Survey.mean_ground_height_m``, the
+paper's H_average, is the mean under the images). The station is laid out on a grid of blocks in a
+*site frame* rotated so that the rows run along its first axis (``row_azimuth_deg`` is the
+direction the tilted panels face, clockwise from north; 180 = south-facing rows that run
+east-west); the block under the extent's centre is always PV. Each block is one of:
 
 * ``pv``: an array of parallel rows. A row is a chain of *tables* (``modules_per_table`` modules
   along the row, ``modules_up`` modules up the slope, portrait 1.0 x 1.7 m modules with 2 cm gaps

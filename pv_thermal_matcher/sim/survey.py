@@ -12,7 +12,8 @@ lazily.
     survey.truth.raycast(stamp_ns, uv_px)   # (N, 3) ENU points, NaN where nothing
     survey.truth.transfer(stamp_a, uv_px, stamp_b)   # the exact correspondences in image b
     survey.save_truth(directory)            # truth/ files as simulate_flight writes them
-    survey.enu, survey.mean_ground_height_m, survey.sensors (SensorStreams)
+    survey.enu, survey.sensors (SensorStreams)
+    survey.mean_ground_height_m             # paper's H_average: mean terrain under the images
 
 ``SimFrame.prior`` is what the sensors give at the image stamp: GNSS fixes interpolated linearly
 and attitude samples slerped to the stamp (ENU, :func:`~pv_thermal_matcher.sim.sensors.prior_at`);
@@ -30,7 +31,7 @@ import numpy as np
 
 from ..core.config import check_range
 from ..core.errors import ConfigError
-from ..core.geometry import CameraIntrinsics, CameraPose, EnuFrame
+from ..core.geometry import CameraIntrinsics, CameraPose, EnuFrame, intersect_plane
 from ..core.types import Frame, PosePrior
 from .flight import FlightConfig, FlightPlan, plan_flight
 from .render import RenderConfig, RenderedImage, Renderer
@@ -101,17 +102,29 @@ class Survey:
         self.plan: FlightPlan = plan_flight(config.flight, config.intrinsics, config.seed)
         extent = self.plan.coverage_en_m(config.intrinsics, config.flight.altitude_m)
         self.scene = Scene.build(config.scene_config, config.seed, extent)
-        self.mean_ground_height_m = self.scene.mean_ground_height_m
         self.stamps_ns = self.plan.stamps_ns
         self.true_poses = self.plan.true_poses()
+        self.mean_ground_height_m = self._measurement_area_height()
         self.sensors: SensorStreams = simulate_sensors(self.plan.trajectory, self.stamps_ns,
                                                        self.enu, config.sensors, config.seed)
         self.truth = GroundTruth(self.scene, config.intrinsics, self.enu,
                                  {int(s): p for s, p in zip(self.stamps_ns, self.true_poses,
                                                             strict=True)},
                                  {int(s): int(k) for s, k in zip(self.stamps_ns, self.plan.strip,
-                                                                 strict=True)})
+                                                                 strict=True)},
+                                 mean_ground_height_m=self.mean_ground_height_m)
         self.renderer = Renderer(self.scene, config.intrinsics, config.render, config.seed)
+
+    def _measurement_area_height(self) -> float:
+        """The paper's H_average: mean terrain height under the images (a 9 x 9 grid of each
+        image's rays, met at the scene's mean height; the terrain is too gentle to matter)."""
+        k = self.intrinsics
+        u, v = np.meshgrid(np.linspace(0, k.width_px - 1, 9), np.linspace(0, k.height_px - 1, 9))
+        grid = np.stack([u.ravel(), v.ravel()], axis=1)
+        pts = np.vstack([intersect_plane(p, k, grid, self.scene.mean_ground_height_m)
+                         for p in self.true_poses])
+        ok = np.isfinite(pts).all(axis=1)
+        return float(self.scene.terrain.height(pts[ok, 0], pts[ok, 1]).mean())
 
     def __len__(self) -> int:
         return len(self.stamps_ns)

@@ -47,13 +47,16 @@ class GroundTruth:
     """Exact camera poses by stamp plus the scene they look at."""
 
     def __init__(self, scene: Scene, intrinsics: CameraIntrinsics, enu: EnuFrame,
-                 poses: dict[int, CameraPose], strips: dict[int, int] | None = None) -> None:
+                 poses: dict[int, CameraPose], strips: dict[int, int] | None = None, *,
+                 mean_ground_height_m: float | None = None) -> None:
         self.scene = scene
         self.intrinsics = intrinsics
         self.enu = enu
         self.poses = dict(poses)
         self.strips = dict(strips or {})
-        self.mean_ground_height_m = scene.mean_ground_height_m
+        # the paper's H_average: the survey's (measurement area's), else the whole scene's
+        self.mean_ground_height_m = scene.mean_ground_height_m if mean_ground_height_m is None \
+            else float(mean_ground_height_m)
 
     @property
     def stamps_ns(self) -> list[int]:
@@ -177,7 +180,8 @@ def load_truth(directory: Path) -> GroundTruth:
             msg = f'{directory / "cameras.csv"}: bad truth column ({exc})'
             raise InputError(msg) from exc
         poses[row.stamp_ns] = CameraPose(np.array(p), row.enu_from_optical)
-    truth = GroundTruth(scene, intrinsics, enu, poses, strips)
+    truth = GroundTruth(scene, intrinsics, enu, poses, strips,
+                        mean_ground_height_m=doc.get('mean_ground_height_m'))
     expected = np.asarray(doc.get('check_points_enu_m', []), dtype=np.float64).reshape(-1, 3)
     if poses and len(expected):
         got = _check_points(truth)

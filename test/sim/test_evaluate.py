@@ -127,13 +127,15 @@ def test_evaluate_cli_writes_json_and_a_table(dense_survey, truth_dir, tmp_path,
     assert evaluate_main([str(tmp_path / 'nowhere'), '--truth', str(truth_dir)]) == 2
 
 
-def test_truth_rebuilt_differently_is_refused(truth_dir, tmp_path):
+def test_truth_rebuilt_differently_is_refused(dense_survey, truth_dir, tmp_path):
     import shutil
 
     from pv_thermal_matcher.core.errors import InputError
     from pv_thermal_matcher.sim.truth import load_truth
 
-    assert len(load_truth(truth_dir).poses) > 0
+    loaded = load_truth(truth_dir)
+    assert len(loaded.poses) == len(dense_survey)
+    assert loaded.mean_ground_height_m == pytest.approx(dense_survey.mean_ground_height_m)
     bad = tmp_path / 'truth'
     shutil.copytree(truth_dir, bad)
     doc = json.loads((bad / 'scene.json').read_text())
