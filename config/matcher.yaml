@@ -59,6 +59,8 @@ matcher_node:
     frontend.matching.search_radius_max_px: 96.0
     # coarse alignment on a downsampled image
     frontend.matching.align_scale: 0.5
+    # frontend.matching.align_margin_min (float; see PipelineConfig)
+    frontend.matching.align_margin_min: 0.01
     # descriptor search radius after the coarse alignment
     frontend.matching.gate_radius_px: 8.0
     # platform.md: 5 deg gate on predicted orientation
@@ -165,6 +167,8 @@ matcher_node:
     smoother.window_max_iterations: 6
     # LM iterations of the global refinement
     smoother.global_max_iterations: 40
+    # smoother.refine_tie_points_per_image (int; see PipelineConfig)
+    smoother.refine_tie_points_per_image: 400
     # tie observations for an image to count as aligned
     smoother.min_aligned_observations: 6
     # never reject residuals below this (pixel noise)
