@@ -86,6 +86,7 @@ class SimFrame:
     strip: int  # -1 on strip-end turns
     depth_m: np.ndarray  # (H, W) float32, depth along the optical axis
     temperature_c: np.ndarray  # (H, W) float32, noise-free scene temperature
+    surface_id: np.ndarray  # (H, W) int64: >> 56 gives the kind (scene.KIND_*, 1 = panel)
 
     def as_frame(self) -> Frame:
         """The pipeline's input type (image + prior, no truth)."""
@@ -140,7 +141,7 @@ class Survey:
         r = self.render(index)
         return SimFrame(index, int(self.stamps_ns[index]), r.image, r.encoding, r.jpeg,
                         self.intrinsics, self.true_poses[index], self.prior(index),
-                        int(self.plan.strip[index]), r.depth_m, r.temperature_c)
+                        int(self.plan.strip[index]), r.depth_m, r.temperature_c, r.surface_id)
 
     def save_truth(self, directory: str | Path) -> None:
         """Write the ground truth (cameras.csv, priors.csv, scene.json; see :mod:`.truth`)."""
