@@ -3,8 +3,9 @@
 Pipeline per image (one ray per pixel centre, vectorised numpy):
 
 1. Ray cast the scene at the camera pose: temperature (deg C), depth along the optical axis (m) and
-   the surface id of every pixel. Sub-pixel structure (module gaps, frames, cell lines) is blended
-   by its coverage of the pixel footprint (range / focal length), so it does not alias.
+   the surface id of every pixel; pixels on geometric edges average 4 more sub-pixel rays.
+   Sub-pixel structure (module gaps, frames, cell lines) is blended by its coverage of the pixel
+   footprint (range / focal length), so it does not alias.
 2. Optics and sensor: Gaussian blur (``blur_sigma_px``), vignetting, column and row fixed-pattern
    noise (fixed per camera, slowly drifting), temporal noise (NETD).
 3. Output by palette:
@@ -58,6 +59,7 @@ class RenderConfig:
     agc_headroom: float = 0.14  # the high percentile maps below white; hot spots saturate
     agc_floor: float = 0.08  # the low percentile maps above black: cold shadows stay dark blue
     jpeg_quality: int = 88  # 0 disables the JPEG round trip of 8-bit palettes
+    edge_supersampling: bool = True  # 4 extra rays per pixel at geometric edges (no staircases)
 
     def __post_init__(self) -> None:
         check_choice(self, 'palette', PALETTES)
@@ -144,7 +146,40 @@ class Renderer:
         footprint = hits.t / self.intrinsics.fx_px
         temp = self.thermal.shade(hits, dirs, footprint)
         depth = (hits.t * self._cos_axis).astype(np.float32)
-        return temp.reshape(h, w), depth.reshape(h, w), hits.surface_id.reshape(h, w)
+        sid = hits.surface_id.reshape(h, w)
+        if self.config.edge_supersampling:
+            temp = self._supersample_edges(pose, temp.reshape(-1), sid)
+        return temp.reshape(h, w), depth.reshape(h, w), sid
+
+    # 2 x 2 sub-pixel offsets (px) averaged with the centre sample at geometric edges
+    _SUB = np.array([[-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]])
+
+    def _supersample_edges(self, pose: CameraPose, temp: np.ndarray, sid: np.ndarray
+                           ) -> np.ndarray:
+        """Average 4 sub-pixel rays (plus the centre) where a pixel's neighbourhood spans two
+        surfaces (panel rows and tables against the ground, roof edges, tree rims): a detector
+        pixel integrates over its area, so geometric edges are not staircases. Module gaps and
+        frames inside a table need no rays: the thermal model blends them by coverage."""
+        body = sid >> 8  # kind, object, row, table: the geometric surfaces
+        edge = np.zeros(sid.shape, dtype=bool)
+        edge[:, 1:] |= body[:, 1:] != body[:, :-1]
+        edge[:, :-1] |= body[:, 1:] != body[:, :-1]
+        edge[1:, :] |= body[1:, :] != body[:-1, :]
+        edge[:-1, :] |= body[1:, :] != body[:-1, :]
+        idx = np.nonzero(edge.ravel())[0]
+        if not len(idx):
+            return temp
+        k = self.intrinsics
+        w = k.width_px
+        uv = np.stack([idx % w, idx // w], axis=1).astype(np.float64)
+        acc = temp[idx].astype(np.float64)
+        for off in self._SUB:
+            dirs = pose.rays_enu(uv + off, k)
+            hits = self.scene.intersect(pose.position_enu_m, dirs)
+            acc += self.thermal.shade(hits, dirs, 0.5 * hits.t / k.fx_px)
+        out = temp.copy()
+        out[idx] = (acc / (1 + len(self._SUB))).astype(np.float32)
+        return out
 
     def render(self, pose: CameraPose, index: int) -> RenderedImage:
         """Render image number ``index`` (seeds its noise and AGC) at ``pose``."""
