@@ -196,6 +196,11 @@ class MatchConfig:
     search_radius_min_px: float = 24.0
     search_radius_max_px: float = 96.0
     align_scale: float = 0.5  # coarse alignment on a downsampled image
+    # Rotations (deg, about the new image's centre) tried by the coarse alignment against the
+    # relative attitude error. Measured on the rotated utility survey, (-1.5 .. 1.5 by 0.75)
+    # lowered pair precision (98.7 -> 97.9 %: more freedom, more repetition peaks) at 5x the
+    # cost, so only the predicted rotation by default.
+    align_rotations_deg: tuple[float, ...] = (0.0,)
     # A pair whose best alignment beats the best one a gate or more away by less than this
     # (correlation units) is ambiguous (pure repetition in the overlap) and not matched.
     align_margin_min: float = 0.01
@@ -226,6 +231,11 @@ class MatchConfig:
         check_range(self, 'search_radius_max_px', 1.0)
         check_range(self, 'align_scale', 0.1, 1.0)
         check_range(self, 'align_margin_min', 0.0, 1.0)
+        if not self.align_rotations_deg or not all(
+                isinstance(a, (int, float)) and abs(a) <= 30.0 for a in self.align_rotations_deg):
+            msg = ('MatchConfig.align_rotations_deg must be a non-empty tuple of angles within '
+                   f'+-30 deg, got {self.align_rotations_deg!r}')
+            raise ConfigError(msg)
         check_range(self, 'gate_radius_px', 0.5, 200.0)
         check_range(self, 'line_angle_gate_deg', 0.1, 90.0)
         check_range(self, 'point_ratio', 0.0, 1.0, low_open=True)

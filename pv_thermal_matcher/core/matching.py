@@ -218,17 +218,18 @@ def coarse_shift(small_a: np.ndarray, small_b: np.ndarray, h_ab: np.ndarray, rad
     """
     s = np.diag([scale, scale, 1.0])
     h_small = s @ h_ab @ np.linalg.inv(s)
-    a, b = small_a, small_b
+    a, b = small_a.astype(np.float32), small_b.astype(np.float32)
     hb, wb = b.shape
     r = max(1, int(math.ceil(radius_px * scale)))
-    warped = cv2.warpPerspective(a.astype(np.float32), h_small, (wb, hb), flags=cv2.INTER_LINEAR,
-                                 borderValue=-1.0)
-    valid = cv2.erode((warped >= 0).astype(np.uint8), np.ones((5, 5), np.uint8))
+    warped = cv2.warpPerspective(a, h_small, (wb, hb), flags=cv2.INTER_LINEAR, borderValue=0.0)
+    inside = cv2.warpPerspective(np.ones_like(a), h_small, (wb, hb), flags=cv2.INTER_NEAREST,
+                                 borderValue=0.0)
+    valid = cv2.erode((inside > 0.5).astype(np.uint8), np.ones((5, 5), np.uint8))
     if valid.sum() < 400:
         return np.zeros(2), float('nan'), float('inf')
     if b.std() < 1.0:
         return np.zeros(2), float('nan'), float('inf')
-    res = _tiled_correlation(warped, valid, b.astype(np.float32), r, tiles)
+    res = _tiled_correlation(warped, valid, b, r, tiles)
     if res is None:
         return np.zeros(2), float('nan'), float('inf')
     dy, dx = np.mgrid[0:res.shape[0], 0:res.shape[1]]
@@ -250,6 +251,14 @@ def coarse_shift(small_a: np.ndarray, small_b: np.ndarray, h_ab: np.ndarray, rad
     far = (dx - ix) ** 2 + (dy - iy) ** 2 > (excl_px * scale) ** 2
     margin = float(score[iy, ix] - score[far].max()) if far.any() else float('inf')
     return shift_small / scale, float(res[iy, ix]), margin
+
+
+def _rotated(h_ab: np.ndarray, angle_rad: float, centre_px: np.ndarray) -> np.ndarray:
+    """``h_ab`` followed by a rotation of b's pixels by ``angle_rad`` about ``centre_px``."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    cx, cy = centre_px
+    r = np.array([[c, -s, cx - c * cx + s * cy], [s, c, cy - s * cx - c * cy], [0.0, 0.0, 1.0]])
+    return r @ h_ab
 
 
 def _shifted(h_ab: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
@@ -373,8 +382,19 @@ def match_pair(a_points: PointFeatures, a_lines: LineFeatures, a_small: np.ndarr
     if h0 is None:
         return PairMatches.empty()
     radius = min(config.search_radius_max_px, max(config.search_radius_min_px, 3.0 * sigma_px))
-    shift, score, margin = coarse_shift(a_small, b_small, h0, radius, sigma_px,
-                                        config.align_scale, excl_px=2.0 * config.gate_radius_px)
+    # The attitude error also rotates the images against each other (a degree is 5-8 px at
+    # the corners); config.align_rotations_deg lists the rotations about b's centre to try,
+    # the best-correlated one is kept.
+    centre = np.array([(intrinsics_b.width_px - 1) / 2.0, (intrinsics_b.height_px - 1) / 2.0])
+    best = None
+    for angle in config.align_rotations_deg:
+        h_rot = _rotated(h0, math.radians(angle), centre)
+        shift, score, margin = coarse_shift(a_small, b_small, h_rot, radius, sigma_px,
+                                            config.align_scale,
+                                            excl_px=2.0 * config.gate_radius_px)
+        if best is None or (np.isfinite(score) and not score <= best[2]):
+            best = (h_rot, shift, score, margin)
+    h0, shift, score, margin = best
     if margin < config.align_margin_min:
         # Repetition: another shift aligns the images about as well; no match is safer than
         # a whole pair one module off (its ties would spread through the tracks).
