@@ -28,7 +28,8 @@ import numpy as np
 
 from pv_thermal_matcher.loopback import loopback_env
 
-DOMAIN_BASE = 150
+# Domain ids of its own (10..99 by process id), apart from another run's or a test session's.
+DOMAIN_BASE = 10 + (os.getpid() % 22) * 4
 IMAGE_TOPIC = '/thermal/image_raw'
 IMAGE_TYPE = 'sensor_msgs/msg/Image'
 

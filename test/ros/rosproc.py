@@ -2,12 +2,26 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
 from pathlib import Path
 
 from pv_thermal_matcher.loopback import loopback_env
+
+# Each test session takes a block of 5 domain ids from its process id, so that two suites run at
+# once on one machine (several engineers, CI) do not hear each other; ids stay in 10..99, the
+# range ROS 2 documents as safe.
+_BASE = 10 + (os.getpid() % 18) * 5
+
+#: Offsets of the DDS tests in the session's block.
+DDS_EXCHANGE, NODE_LIVE, NODE_PARAMS, NODE_SHUTDOWN, REPLAY = range(5)
+
+
+def domain(offset: int) -> int:
+    """This session's ROS_DOMAIN_ID for the test with this offset."""
+    return _BASE + offset
 
 
 def spawn(args: list[str], domain: int, log: Path | None = None) -> subprocess.Popen:

@@ -14,7 +14,8 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import rosproc  # noqa: E402 - the helper beside this file
 
-DOMAIN = 101
+DOMAIN = rosproc.domain(rosproc.DDS_EXCHANGE)
+
 
 _SENDER = textwrap.dedent('''
     import time

@@ -25,9 +25,9 @@ import rosproc  # noqa: E402 - the helpers beside this file
 import sample_bag  # noqa: E402
 
 PARAMS_FILE = Path(__file__).resolve().parents[2] / 'config' / 'matcher.yaml'
-DOMAIN_LIVE = 102
-DOMAIN_PARAMS = 103
-DOMAIN_SHUTDOWN = 104
+DOMAIN_LIVE = rosproc.domain(rosproc.NODE_LIVE)
+DOMAIN_PARAMS = rosproc.domain(rosproc.NODE_PARAMS)
+DOMAIN_SHUTDOWN = rosproc.domain(rosproc.NODE_SHUTDOWN)
 
 
 def _stamp(t) -> int:

@@ -18,7 +18,8 @@ from pv_thermal_matcher.ros.replay import ReplayOptions, iter_bag_raw
 sys.path.insert(0, str(Path(__file__).parent))
 import rosproc  # noqa: E402 - the helper beside this file
 
-DOMAIN = 105
+DOMAIN = rosproc.domain(rosproc.REPLAY)
+
 S = 1_000_000_000
 T0 = 1_700_000_000 * S
 FIX = 'sensor_msgs/msg/NavSatFix'
