@@ -90,9 +90,9 @@ def test_replay_selects_remaps_offsets_loops_and_publishes_clock(tmp_path):
         lats = [round((f.latitude - 47.0) * 1e6) for f in fixes[:10]]
         # Offset 0.25 s skips fixes 0-2; the loop starts again at 3.
         assert lats == [3, 4, 5, 6, 7, 8, 9, 3, 4, 5]
-        # Rate 0.5: fixes 0.1 s apart in the bag arrive ~0.2 s apart.
-        gaps = np.diff(arrivals[:7])
-        assert 0.12 < float(np.median(gaps)) < 0.3
+        # Rate 0.5: fixes 3..9 span 0.6 s of the bag and ~1.2 s of wall time (a loaded machine
+        # can only delay the later ones, so the lower bound is the firm one).
+        assert 0.9 < arrivals[6] - arrivals[0] < 3.0
         assert clocks and all(c.clock.sec == T0 // S for c in clocks)
     finally:
         if proc is not None:
