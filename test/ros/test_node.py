@@ -57,11 +57,12 @@ def test_replayed_bag_gives_offline_tie_points_counts_bad_input_and_survives_sig
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rclpy.serialization import deserialize_message
 
-    from pv_thermal_matcher.cli.process_bag import process_bag
+    from pv_thermal_matcher.cli.process_bag import load_params, process_bag
 
-    # The reference: process_bag on the same bag (no refinement: the per-image outputs are what
-    # the node publishes).
-    offline = process_bag(bag.path, tmp_path / 'offline', refinement=False, progress=False)
+    # The reference: process_bag on the same bag with the same parameter file (no refinement:
+    # the per-image outputs are what the node publishes).
+    offline = process_bag(bag.path, tmp_path / 'offline', params=load_params(PARAMS_FILE),
+                          refinement=False, progress=False)
     assert offline['images'] == len(bag.image_stamps_ns)
     offline_log, _ = read_mcap_log(tmp_path / 'offline' / 'tie_points.mcap')
     expected = [deserialize_message(m.data, TiePointArray) for m in offline_log
