@@ -59,6 +59,8 @@ matcher_node:
     frontend.matching.search_radius_max_px: 96.0
     # coarse alignment on a downsampled image
     frontend.matching.align_scale: 0.5
+    # frontend.matching.align_rotations_deg (list of float; see PipelineConfig)
+    frontend.matching.align_rotations_deg: [0.0]
     # frontend.matching.align_margin_min (float; see PipelineConfig)
     frontend.matching.align_margin_min: 0.01
     # descriptor search radius after the coarse alignment
