@@ -422,10 +422,11 @@ class SmootherConfig:
     window_max_tie_points: int = 900  # tie points of a window at most (bounds the update time)
     window_max_iterations: int = 6  # LM iterations of a window
     global_max_iterations: int = 40  # LM iterations of the global refinement
-    # Observations per image in the global LM, from the longest tracks (0: all). The others are
-    # triangulated again at the adjusted poses. Bounds memory: 1000 images with all 524
-    # observations per image peaked at 1.8 GB.
-    refine_tie_points_per_image: int = 400
+    # Observations in the global LM at most (0: no limit); beyond it each image gets an equal
+    # share from its longest tracks and the rest are triangulated again at the adjusted poses.
+    # Bounds memory (1000 images x 524 observations, all in: 1.8 GB peak); on 118 images a
+    # share of 400 of ~800 per image cost 0.066 vs 0.056 deg median rotation error.
+    refine_max_observations: int = 400_000
     min_aligned_observations: int = 6  # tie observations for an image to count as aligned
     post_adjustment_min_px: float = 1.5  # never reject residuals below this (pixel noise)
     post_adjustment_max_rounds: int = 8  # iterations of the 3 x RMSE rejection (paper 2.2.3)
@@ -445,7 +446,7 @@ class SmootherConfig:
         check_range(self, 'min_triangulation_angle_deg', 0.0, 45.0)
         for name in ('min_resection_points', 'window_images', 'window_max_tie_points',
                      'window_max_iterations',
-                     'global_max_iterations', 'refine_tie_points_per_image',
+                     'global_max_iterations', 'refine_max_observations',
                      'min_aligned_observations', 'post_adjustment_max_rounds'):
             if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int):
                 msg = f'SmootherConfig.{name} must be an integer, got {getattr(self, name)!r}'
@@ -455,7 +456,7 @@ class SmootherConfig:
         check_range(self, 'window_max_tie_points', 10, 1000000)
         check_range(self, 'window_max_iterations', 1, 1000)
         check_range(self, 'global_max_iterations', 0, 10000)
-        check_range(self, 'refine_tie_points_per_image', 0, 1000000)
+        check_range(self, 'refine_max_observations', 0, 10**9)
         check_range(self, 'min_aligned_observations', 1, 10000)
         check_range(self, 'post_adjustment_max_rounds', 0, 100)
         if not isinstance(self.gnss_increments_in_refinement, bool):

@@ -17,8 +17,8 @@ Design (bounded cost per image, accuracy of a batch adjustment at the end):
    residual exceeds 3 x RMSE against the adjusted solution are rejected (iterated, as the RMSE
    shrinks once gross errors are out), counted, and their tie points updated.
 5. ``refine()``: a global batch LM over all images from the incremental solution, on the
-   best-observed tie points (the longest tracks until every image has
-   ``refine_tie_points_per_image``), then the same rejection and a final solve; every other
+   tie points (beyond ``refine_max_observations`` the longest tracks until every image has
+   its share), then the same rejection and a final solve; every other
    tie point is triangulated again at the adjusted poses and judged by the same criterion.
    ``batch_adjust()`` is batch LM from the priors on the same tie points, the reference.
 
@@ -495,12 +495,17 @@ class Smoother:
         return up
 
     def _global(self, up: SmootherUpdate, *, wide: bool) -> None:
-        """The global solve on the best-observed tie points (``refine_tie_points_per_image``
-        per image: memory and time stay bounded at thousands of images), then every other tie
-        point triangulated again at the adjusted poses and judged by the same criterion."""
+        """The global solve on all tie points, or when they exceed ``refine_max_observations``
+        on the best-observed ones (an equal share per image: memory and time stay bounded at
+        thousands of images); every other tie point is then triangulated again at the adjusted
+        poses and judged by the same criterion."""
         cfg = self.config
         tids = sorted(tid for tid, t in self._tracks.items() if t.point is not None)
-        chosen = self._select(tids, cfg.refine_tie_points_per_image)
+        total = sum(sum(self._tracks[tid].active) for tid in tids)
+        per_image = 0
+        if cfg.refine_max_observations and total > cfg.refine_max_observations:
+            per_image = max(50, cfg.refine_max_observations // max(1, len(self._cams)))
+        chosen = self._select(tids, per_image)
         free = sorted({ci for tid in chosen for ci in self._tracks[tid].active_cams()})
         self._solve(free, chosen, up, wide=wide, max_iterations=cfg.global_max_iterations,
                     resolve=True, increments=cfg.gnss_increments_in_refinement)
