@@ -169,8 +169,8 @@ matcher_node:
     smoother.window_max_iterations: 6
     # LM iterations of the global refinement
     smoother.global_max_iterations: 40
-    # smoother.refine_tie_points_per_image (int; see PipelineConfig)
-    smoother.refine_tie_points_per_image: 400
+    # smoother.refine_max_observations (int; see PipelineConfig)
+    smoother.refine_max_observations: 400000
     # tie observations for an image to count as aligned
     smoother.min_aligned_observations: 6
     # never reject residuals below this (pixel noise)
