@@ -204,6 +204,7 @@ class MatchConfig:
     # A pair whose best alignment beats the best one a gate or more away by less than this
     # (correlation units) is ambiguous (pure repetition in the overlap) and not matched.
     align_margin_min: float = 0.01
+    turn_align_margin_min: float = 0.05  # the same for pairs with a strip-end turn image
     gate_radius_px: float = 8.0  # descriptor search radius after the coarse alignment
     line_angle_gate_deg: float = 5.0  # platform.md: 5 deg gate on predicted orientation
     point_ratio: float = 0.85  # ratio test among the candidates inside the gate
@@ -231,6 +232,7 @@ class MatchConfig:
         check_range(self, 'search_radius_max_px', 1.0)
         check_range(self, 'align_scale', 0.1, 1.0)
         check_range(self, 'align_margin_min', 0.0, 1.0)
+        check_range(self, 'turn_align_margin_min', 0.0, 1.0)
         if not self.align_rotations_deg or not all(
                 isinstance(a, (int, float)) and abs(a) <= 30.0 for a in self.align_rotations_deg):
             msg = ('MatchConfig.align_rotations_deg must be a non-empty tuple of angles within '

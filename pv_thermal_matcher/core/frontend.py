@@ -224,20 +224,24 @@ class Frontend:
         return observations
 
     def _pair(self, old: _Stored, new: _Stored, pose_a: CameraPose, pose_b: CameraPose,
-              ground_height_m: float, stats: FrameStats,
-              nstats: NeighbourStats) -> _Ties:
+              ground_height_m: float, stats: FrameStats, nstats: NeighbourStats) -> _Ties:
+        """Match, apply the criteria and cut endpoints for one pair."""
         cfg, cc = self._config, self._config.criteria
         t0 = self._clock()
         mc = cfg.matching
         sigma = prior_sigma_px(pose_a, pose_b, new.intrinsics, ground_height_m,
                                mc.relative_position_sigma_m, mc.relative_attitude_sigma_deg)
+        # A new turn image has the least reliable attitude prior (heading changes fast; a
+        # trigger delay becomes a rotation): its alignment must be unambiguous by a wider
+        # margin. Later straight-flight images tie it at the normal margin.
+        margin_min = mc.turn_align_margin_min if new.turn else mc.align_margin_min
         m = match_pair(old.points, old.lines, old.small, new.points, new.lines, new.small,
                        pose_a=pose_a, pose_b=pose_b, intrinsics_a=old.intrinsics,
                        intrinsics_b=new.intrinsics, ground_height_m=ground_height_m,
-                       sigma_px=sigma, config=cfg.matching)
+                       sigma_px=sigma, config=cfg.matching, margin_min=margin_min)
         stats.time_matching_ms += self._ms(t0)
         t0 = self._clock()
-        nstats.matched = not m.align_margin < mc.align_margin_min  # ambiguous: not matched
+        nstats.matched = not m.align_margin < margin_min  # ambiguous: not matched
         nstats.candidate_line_matches = len(m.lines)
         nstats.candidate_point_matches = len(m.points)
         stats.candidate_matches += len(m.lines) + len(m.points)

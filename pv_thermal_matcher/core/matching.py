@@ -372,10 +372,12 @@ def match_pair(a_points: PointFeatures, a_lines: LineFeatures, a_small: np.ndarr
                b_points: PointFeatures, b_lines: LineFeatures, b_small: np.ndarray, *,
                pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: CameraIntrinsics,
                intrinsics_b: CameraIntrinsics, ground_height_m: float, sigma_px: float,
-               config: MatchConfig = MatchConfig()) -> PairMatches:
+               config: MatchConfig = MatchConfig(), margin_min: float | None = None
+               ) -> PairMatches:
     """Match a stored image a to the new image b guided by their poses (see module doc).
 
     ``a_small`` / ``b_small``: :func:`align_image` of the two images at ``config.align_scale``.
+    ``margin_min`` overrides ``config.align_margin_min`` (stricter at strip-end turns).
     """
     h0 = predicted_mapping(pose_a, pose_b, intrinsics_a, intrinsics_b,
                            ground_height_m + config.feature_height_m)
@@ -395,7 +397,7 @@ def match_pair(a_points: PointFeatures, a_lines: LineFeatures, a_small: np.ndarr
         if best is None or (np.isfinite(score) and not score <= best[2]):
             best = (h_rot, shift, score, margin)
     h0, shift, score, margin = best
-    if margin < config.align_margin_min:
+    if margin < (config.align_margin_min if margin_min is None else margin_min):
         # Repetition: another shift aligns the images about as well; no match is safer than
         # a whole pair one module off (its ties would spread through the tracks).
         return dataclasses.replace(PairMatches.empty(h0), shift_px=shift, align_score=score,
