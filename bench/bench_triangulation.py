@@ -33,7 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from synthetic_ties import sim_survey_ties, similarity_errors  # noqa: E402
 
 # images -> (strips, straight images per strip); two turn images per strip end come on top.
-SIZES = {54: (4, 12), 120: (6, 18), 200: (8, 23), 1000: (10, 98), 3767: (20, 186)}
+SIZES = {54: (4, 12), 120: (6, 18), 200: (8, 23), 300: (3, 98), 1000: (10, 98),
+         3767: (20, 186)}
 
 
 def _survey(images: int, seed: int):
@@ -113,6 +114,7 @@ def run_one(images: int, ties: str, seed: int, outliers: float, points: int,
     out['refined'] = _score([e.pose for e in est], truth)
     out['refined']['aligned'] = sum(e.aligned for e in est)
     out['refined']['rejected'] = up.rejected_post_adjustment
+    out['refined']['restarted_from_priors'] = up.restarted
     total, used = sm.observation_counts()
     out['observations_total_used'] = [total, used]
     out['peak_rss_mb_before_batch'] = round(

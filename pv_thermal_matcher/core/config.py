@@ -429,6 +429,10 @@ class SmootherConfig:
     # Bounds memory (1000 images x 524 observations, all in: 1.8 GB peak); on 118 images a
     # share of 400 of ~800 per image cost 0.066 vs 0.056 deg median rotation error.
     refine_max_observations: int = 400_000
+    # refine() restarts from the priors when the solution strays from GNSS by more than this
+    # (per-axis RMS after the median offset): 998 images in strips of ~100, window by window,
+    # drifted to 2-4 m and LM from there stopped at 1-2 m; from the priors it reached 0.04 m.
+    refine_restart_gnss_rms_m: float = 1.0
     min_aligned_observations: int = 6  # tie observations for an image to count as aligned
     post_adjustment_min_px: float = 1.5  # never reject residuals below this (pixel noise)
     post_adjustment_max_rounds: int = 8  # iterations of the 3 x RMSE rejection (paper 2.2.3)
@@ -441,7 +445,8 @@ class SmootherConfig:
                      'attitude_sigma_min_deg', 'landmark_prior_sigma_m',
                      'max_triangulation_error_px', 'bootstrap_triangulation_error_px',
                      'resection_ransac_px', 'resection_max_offset_m',
-                     'resection_max_rotation_deg', 'post_adjustment_min_px'):
+                     'resection_max_rotation_deg', 'post_adjustment_min_px',
+                     'refine_restart_gnss_rms_m'):
             check_range(self, name, 0.0, low_open=True)
         check_range(self, 'gnss_sigma_scale', 0.1, 100.0)
         check_range(self, 'attitude_sigma_scale', 0.1, 1000.0)

@@ -83,6 +83,7 @@ class SmootherUpdate:
     cameras: tuple[int, ...] = ()  # image stamps whose pose changed
     tracks: tuple[int, ...] = ()  # track ids created or updated
     rejected_by_stamp: dict[int, int] = field(default_factory=dict)
+    restarted: bool = False  # refine(): the solution strayed from GNSS; restarted from priors
     time_ms: float = 0.0
 
 
@@ -463,8 +464,19 @@ class Smoother:
 
     def refine(self) -> SmootherUpdate:
         """Global batch LM over every image, from the incremental solution, with the
-        post-adjustment rejection; ``rejected_by_stamp`` tells which images lost what."""
+        post-adjustment rejection; ``rejected_by_stamp`` tells which images lost what.
+
+        A window-by-window solution can drift along long strips (metres after ~100 images),
+        and LM from a bent block stops in a bent block. When the solution strays from the GNSS
+        track by more than ``refine_restart_gnss_rms_m`` (after removing the common offset),
+        before or after the refinement, the refinement restarts from the priors
+        (:meth:`batch_adjust`) and ``restarted`` is set."""
         t0 = time.perf_counter()
+        limit = self.config.refine_restart_gnss_rms_m
+        if self.gnss_deviation_rms_m() > limit:
+            up = self.batch_adjust()
+            up.restarted = True
+            return up
         up = SmootherUpdate()
         # The window rejections were made against partial solutions: judge every observation
         # again against the global one (the Cauchy kernel carries the start).
@@ -473,8 +485,22 @@ class Smoother:
         # Tracks that could not be triangulated early may have enough aligned views now.
         self._triangulate([tid for tid, t in self._tracks.items() if t.point is None], up)
         self._global(up, wide=False)
+        if self.gnss_deviation_rms_m() > limit:
+            up = self.batch_adjust()
+            up.restarted = True
         up.time_ms = (time.perf_counter() - t0) * 1e3
         return up
+
+    def gnss_deviation_rms_m(self) -> float:
+        """Largest per-axis RMS of (estimate - GNSS) over the aligned images after removing the
+        median offset (the offset is invisible to tie points; the rest should be the GNSS's
+        wander and noise). 0 without aligned images."""
+        d = np.array([c.pose.translation() - c.prior.pose.position_enu_m
+                      for c in self._cams if c.aligned]).reshape(-1, 3)
+        if not len(d):
+            return 0.0
+        d -= np.median(d, axis=0)
+        return float(np.sqrt((d ** 2).mean(axis=0)).max())
 
     def batch_adjust(self) -> SmootherUpdate:
         """Batch LM from the priors on the same tie points: the reference the incremental
