@@ -63,6 +63,8 @@ matcher_node:
     frontend.matching.align_rotations_deg: [0.0]
     # frontend.matching.align_margin_min (float; see PipelineConfig)
     frontend.matching.align_margin_min: 0.01
+    # the same for pairs with a strip-end turn image
+    frontend.matching.turn_align_margin_min: 0.05
     # descriptor search radius after the coarse alignment
     frontend.matching.gate_radius_px: 8.0
     # platform.md: 5 deg gate on predicted orientation
@@ -171,6 +173,8 @@ matcher_node:
     smoother.global_max_iterations: 40
     # smoother.refine_max_observations (int; see PipelineConfig)
     smoother.refine_max_observations: 400000
+    # smoother.refine_restart_gnss_rms_m (float; see PipelineConfig)
+    smoother.refine_restart_gnss_rms_m: 1.0
     # tie observations for an image to count as aligned
     smoother.min_aligned_observations: 6
     # never reject residuals below this (pixel noise)
