@@ -405,10 +405,12 @@ class SmootherConfig:
     # bent a 7-image block to a turn's GNSS error (0.10 m vs 0.03 m without them).
     gnss_increments_in_refinement: bool = False
     # Attitude errors are correlated too (a bias of ~1 deg over minutes): at the prior's own
-    # sigma, hundreds of images pin the block's orientation to that bias (measured on 118
-    # images: 0.51 m absolute X error at 1x, 0.15 m at 20x, GNSS 0.11 m); tie points and the
-    # GNSS track orient the block, the attitude only starts and regularises it.
-    attitude_sigma_scale: float = 20.0
+    # sigma, hundreds of images pin the block's orientation to that bias in the global
+    # refinement (118 images: 0.51 m absolute X error at 1x, 0.15 m at 20x, GNSS 0.11 m). A
+    # window needs it at face value: at 20x the first images of a 300-image survey tilted by
+    # 10 deg and the chain never recovered.
+    attitude_sigma_scale: float = 1.0  # windows
+    refine_attitude_sigma_scale: float = 20.0  # global refinement
     attitude_sigma_min_deg: float = 0.2  # floor of the attitude prior sigma
     # Weak prior on each tie point: no rank-deficient two-view point. Thousands of them add up,
     # so it must be very weak or they hold the block where it was (they once held it 2 m off).
@@ -419,7 +421,7 @@ class SmootherConfig:
     min_resection_points: int = 8  # 2D-3D matches for a resection (PnP RANSAC) of a new image
     resection_ransac_px: float = 4.0  # PnP RANSAC inlier threshold
     resection_max_offset_m: float = 15.0  # a resection farther than this from the prior is wrong
-    resection_max_rotation_deg: float = 15.0  # ... or rotated more than this from it
+    resection_max_rotation_deg: float = 5.0  # ... or rotated more than this from it
     window_images: int = 3  # newest images adjusted together with their tie points
     window_max_tie_points: int = 900  # tie points of a window at most (bounds the update time)
     window_max_iterations: int = 6  # LM iterations of a window
@@ -450,6 +452,7 @@ class SmootherConfig:
             check_range(self, name, 0.0, low_open=True)
         check_range(self, 'gnss_sigma_scale', 0.1, 100.0)
         check_range(self, 'attitude_sigma_scale', 0.1, 1000.0)
+        check_range(self, 'refine_attitude_sigma_scale', 0.1, 1000.0)
         check_range(self, 'min_triangulation_angle_deg', 0.0, 45.0)
         for name in ('min_resection_points', 'window_images', 'window_max_tie_points',
                      'window_max_iterations',

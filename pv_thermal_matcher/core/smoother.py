@@ -460,7 +460,7 @@ class Smoother:
                 mine = mine[:share]
             chosen.update(mine)
         self._solve(free, sorted(chosen), up, wide=wide, max_iterations=cfg.window_max_iterations,
-                    resolve=False, increments=True)
+                    resolve=False, increments=True, attitude_scale=cfg.attitude_sigma_scale)
 
     def refine(self) -> SmootherUpdate:
         """Global batch LM over every image, from the incremental solution, with the
@@ -534,7 +534,8 @@ class Smoother:
         chosen = self._select(tids, per_image)
         free = sorted({ci for tid in chosen for ci in self._tracks[tid].active_cams()})
         self._solve(free, chosen, up, wide=wide, max_iterations=cfg.global_max_iterations,
-                    resolve=True, increments=cfg.gnss_increments_in_refinement)
+                    resolve=True, increments=cfg.gnss_increments_in_refinement,
+                    attitude_scale=cfg.refine_attitude_sigma_scale)
         picked = set(chosen)
         rest = [tid for tid in tids if tid not in picked]
         for tid in rest:
@@ -559,7 +560,8 @@ class Smoother:
                 count[cams] += 1
         return sorted(chosen)
 
-    def _build(self, free: list[int], tids: list[int], *, wide: bool, increments: bool
+    def _build(self, free: list[int], tids: list[int], *, wide: bool, increments: bool,
+               attitude_scale: float
                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[tuple[int, int]]]:
         cfg = self.config
         graph = gtsam.NonlinearFactorGraph()
@@ -572,7 +574,7 @@ class Smoother:
                              cfg.gnss_sigma_min_m)
             graph.add(gtsam.GPSFactor(X(ci), cam.prior.pose.position_enu_m,
                                       gtsam.noiseModel.Diagonal.Sigmas(sig)))
-            rot_sig = math.radians(max(cam.prior.attitude_sigma_deg * cfg.attitude_sigma_scale,
+            rot_sig = math.radians(max(cam.prior.attitude_sigma_deg * attitude_scale,
                                        cfg.attitude_sigma_min_deg))
             graph.add(gtsam.PoseRotationPrior3D(X(ci), gtsam.Rot3(cam.prior.pose.enu_from_optical),
                                                 gtsam.noiseModel.Isotropic.Sigma(3, rot_sig)))
@@ -647,12 +649,13 @@ class Smoother:
                                               noise))
 
     def _optimize(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
-                  max_iterations: int, increments: bool
+                  max_iterations: int, increments: bool, attitude_scale: float
                   ) -> tuple[gtsam.Values | None, list[tuple[int, int]]]:
         """LM on the window; variables GTSAM reports as indeterminant are dropped and retried."""
         free, tids = list(free), list(tids)
         for _ in range(8):
-            graph, values, used = self._build(free, tids, wide=wide, increments=increments)
+            graph, values, used = self._build(free, tids, wide=wide, increments=increments,
+                                              attitude_scale=attitude_scale)
             if not used:
                 return None, []
             params = gtsam.LevenbergMarquardtParams()
@@ -677,12 +680,14 @@ class Smoother:
         return None, []
 
     def _solve(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
-               max_iterations: int, resolve: bool, increments: bool) -> None:
+               max_iterations: int, resolve: bool, increments: bool,
+               attitude_scale: float) -> None:
         """Optimise, write back, reject (paper 2.2.3) and, when ``resolve``, solve again without
         the rejected observations. A window does not re-solve: the Cauchy kernel has already
         discounted what is rejected, and the next window adjusts those tie points again."""
         result, used = self._optimize(free, tids, up, wide=wide, max_iterations=max_iterations,
-                                      increments=increments)
+                                      increments=increments,
+                                      attitude_scale=attitude_scale)
         if result is None:
             self._update_aligned(free)
             return
@@ -690,7 +695,8 @@ class Smoother:
             # Graduated kernel: from the wide solution, again with the real one.
             self._write_back(result, free, used)
             result, used = self._optimize(free, tids, up, wide=False,
-                                          max_iterations=max_iterations, increments=increments)
+                                          max_iterations=max_iterations, increments=increments,
+                                      attitude_scale=attitude_scale)
             if result is None:
                 self._update_aligned(free)
                 return
@@ -699,7 +705,8 @@ class Smoother:
         if rejected and resolve:
             # Tie points lost observations: solve once more without them (tie points updated).
             result, used = self._optimize(free, tids, up, wide=False,
-                                          max_iterations=max_iterations, increments=increments)
+                                          max_iterations=max_iterations, increments=increments,
+                                      attitude_scale=attitude_scale)
             if result is not None:
                 self._write_back(result, free, used)
         self._update_aligned(free)
