@@ -143,8 +143,10 @@ matcher_node:
     smoother.gnss_increment_max_gap_s: 10.0
     # smoother.gnss_increments_in_refinement (bool; see PipelineConfig)
     smoother.gnss_increments_in_refinement: false
-    # smoother.attitude_sigma_scale (float; see PipelineConfig)
-    smoother.attitude_sigma_scale: 20.0
+    # windows
+    smoother.attitude_sigma_scale: 1.0
+    # global refinement
+    smoother.refine_attitude_sigma_scale: 20.0
     # floor of the attitude prior sigma
     smoother.attitude_sigma_min_deg: 0.2
     # smoother.landmark_prior_sigma_m (float; see PipelineConfig)
@@ -162,7 +164,7 @@ matcher_node:
     # a resection farther than this from the prior is wrong
     smoother.resection_max_offset_m: 15.0
     # ... or rotated more than this from it
-    smoother.resection_max_rotation_deg: 15.0
+    smoother.resection_max_rotation_deg: 5.0
     # newest images adjusted together with their tie points
     smoother.window_images: 3
     # tie points of a window at most (bounds the update time)
