@@ -326,7 +326,7 @@ def figure_trajectory(run: RunData, truth: Mapping[int, np.ndarray]) -> bytes:
                   zorder=6, label=f'adjusted - GNSS (x{factor})')
     outside = _outside(box, q)
     ax.grid(alpha=0.3)
-    ax.legend(loc='best', fontsize=8)
+    ax.legend(loc='upper right', fontsize=8)
     ax.set_title('Flight trajectory (plan view)'
                  + (f'\n{outside} adjusted cameras outside the view' if outside else ''))
     return _png(fig)
