@@ -468,15 +468,13 @@ class Smoother:
 
         A window-by-window solution can drift along long strips (metres after ~100 images),
         and LM from a bent block stops in a bent block. When the solution strays from the GNSS
-        track by more than ``refine_restart_gnss_rms_m`` (after removing the common offset),
-        before or after the refinement, the refinement restarts from the priors
-        (:meth:`batch_adjust`) and ``restarted`` is set."""
+        track by more than ``refine_restart_gnss_rms_m`` (after removing the common offset)
+        after the refinement, it restarts from the priors (:meth:`batch_adjust`) and
+        ``restarted`` is set. (Before it is no test: a 300-image survey strayed 1.5 m window by
+        window, refined to 0.06/0.08/0.03 m from there but only to 0.65 m in Z from the
+        priors.)"""
         t0 = time.perf_counter()
         limit = self.config.refine_restart_gnss_rms_m
-        if self.gnss_deviation_rms_m() > limit:
-            up = self.batch_adjust()
-            up.restarted = True
-            return up
         up = SmootherUpdate()
         # The window rejections were made against partial solutions: judge every observation
         # again against the global one (the Cauchy kernel carries the start).
