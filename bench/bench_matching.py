@@ -71,24 +71,27 @@ def rss_mb() -> float:
 
 
 def run_frontend(survey, config: FrontendConfig, limit: int | None = None,
-                 rss_every: int = 10) -> dict:
-    """Feed the survey's frames to a Frontend; collect observations, stage times and RSS."""
+                 rss_every: int = 10, keep_observations: bool = True) -> dict:
+    """Feed the survey's frames to a Frontend; collect observations (only counted when not
+    kept, so a long run measures the front end's memory, not this list), stage times, RSS."""
     frontend = Frontend(config, clock=time.thread_time)
     observations, feature_ms, match_ms, rss = [], [], [], []
-    errors = 0
+    errors = n_obs = 0
     n = len(survey) if limit is None else min(limit, len(survey))
     for i, frame in enumerate(survey.frames(range(n))):
         out = frontend.process(frame.as_frame(), ground_height_m=survey.mean_ground_height_m)
         s = out.stats
         errors += bool(s.error)
-        observations.extend(out.observations)
+        if keep_observations:
+            observations.extend(out.observations)
+        n_obs += len(out.observations)
         feature_ms.append(s.time_blocks_ms + s.time_lines_ms + s.time_points_ms)
         if s.neighbours:
             match_ms.append((s.time_matching_ms + s.time_criteria_ms) / len(s.neighbours))
         if i % rss_every == 0 or i == n - 1:
             rss.append((i, rss_mb()))
     return {'observations': observations, 'feature_ms': feature_ms, 'match_ms': match_ms,
-            'rss': rss, 'errors': errors, 'images': n}
+            'rss': rss, 'errors': errors, 'images': n, 'n_observations': n_obs}
 
 
 def connectivity(observations, strips: dict[int, int]) -> tuple[int, int, int]:
@@ -190,9 +193,10 @@ def main(argv: list[str] | None = None) -> int:
         long_flight = dataclasses.replace(flight, strips=max(2, args.memory_images // 60),
                                           images_per_strip=60)
         survey = simulate(survey_config('default', args.seed + 1, long_flight))
-        run = run_frontend(survey, MODES['ours'], limit=args.memory_images, rss_every=50)
-        print(f'\nRSS over a {run["images"]}-image run (image: MB): '
-              + ', '.join(f'{i}: {mb:.0f}' for i, mb in run['rss']))
+        run = run_frontend(survey, MODES['ours'], limit=args.memory_images, rss_every=50,
+                           keep_observations=False)
+        print(f'\nRSS over a {run["images"]}-image run, {run["n_observations"]} observations '
+              f'(image: MB): ' + ', '.join(f'{i}: {mb:.0f}' for i, mb in run['rss']))
     return 0
 
 
