@@ -15,6 +15,17 @@ the peak RSS is that size's.
 
     nice -n 10 .venv/bin/python bench/bench_triangulation.py --images 120 1000
     nice -n 10 .venv/bin/python bench/bench_triangulation.py --images 120 --ties frontend
+
+Measured 2026-12-14 (seed 0, synthetic ties: 10 % whole-module mismatches, 0.5 px noise; shared
+2-core machine, so CPU times are the comparable ones; position after a similarity, X/Y/Z m):
+
+    118 images, 524 obs/img: refined 0.051/0.056/0.010, rot median 0.083 deg; batch LM from
+        the priors 0.052/0.053/0.009, 0.089 deg; GNSS 0.120/0.148/0.137, 1.41 deg; absolute
+        error = GNSS's; update CPU p50 83 / p95 96 ms; refine 6.5 s CPU, batch 13.6 s CPU;
+        peak RSS 318 MB.
+    998 images, 639 obs/img: refined 0.043/0.061/0.048, 0.099 deg; batch LM 0.042/0.056/0.042,
+        0.090 deg; GNSS 0.225/0.268/0.289; update CPU p50 88 / p95 127 ms; refine 44 s CPU,
+        batch 82 s CPU; peak RSS 1.40 GB (1.32 GB before the batch reference).
 """
 
 from __future__ import annotations
