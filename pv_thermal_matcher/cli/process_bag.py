@@ -11,7 +11,9 @@ image and its global refinement, and writes into OUT:
 * ``cameras.csv`` and ``tie_points.csv``: the export contract (``io.exports``);
 * ``colmap/``: COLMAP text model (cameras.txt, images.txt, points3D.txt);
 * ``metashape_reference.csv``: label, latitude, longitude, altitude, yaw, pitch, roll;
-* ``summary.md`` / ``summary.json``: the paper's Table 2 for this run; ``frame_stats.csv``.
+* ``summary.md`` / ``summary.json``: the paper's Table 2 for this run; ``frame_stats.csv``;
+* ``priors.csv``: the GNSS/attitude prior of every image (cameras.csv columns), the baseline;
+* ``report.html``: a self-contained report with pictures (``io.report``).
 
 A bag it cannot read, or one without the needed topics, is an error naming what is missing
 (exit 2). A truncated bag is processed up to the break, the outputs are written, and the summary
@@ -28,7 +30,8 @@ from pathlib import Path
 from typing import Any
 
 OUTPUT_FILES = ('tie_points.mcap', 'cameras.csv', 'tie_points.csv', 'metashape_reference.csv',
-                'summary.md', 'summary.json', 'frame_stats.csv', 'colmap')
+                'summary.md', 'summary.json', 'frame_stats.csv', 'colmap', 'priors.csv',
+                'report.html')
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -90,6 +93,7 @@ class _Run:
         self.assembler = FrameAssembler(sync_config)
         self.log = log
         self.priors: dict[int, Any] = {}
+        self.prior_poses: dict[int, Any] = {}
         self.intrinsics: dict[int, Any] = {}
         self.images = 0
         self.decode_errors = 0
@@ -121,6 +125,7 @@ class _Run:
     def process(self, frame: Any) -> None:
         result = self.pipeline.process(frame)
         self.priors[frame.stamp_ns] = frame.prior.pose.position_enu_m
+        self.prior_poses[frame.stamp_ns] = frame.prior.pose
         self.intrinsics[frame.stamp_ns] = frame.intrinsics
         self.images += 1
         self.last_ns = max(self.last_ns, frame.stamp_ns)
@@ -133,6 +138,7 @@ def _write_exports(out: Path, run: _Run, survey: Any, *, refinement_s: float, tr
     from ..io.exports import camera_rows, tie_rows, write_cameras_csv, write_tie_points_csv
     from ..io.frame_stats_csv import write_frame_stats_csv
     from ..io.metashape import write_metashape_reference
+    from ..io.report import write_report
     from ..io.report_table import format_table, summarize, write_summary
 
     enu = run.assembler.origin
@@ -142,6 +148,9 @@ def _write_exports(out: Path, run: _Run, survey: Any, *, refinement_s: float, tr
         n_cams = write_cameras_csv(out / 'cameras.csv', camera_rows(
             [c.stamp_ns for c in aligned], [c.pose for c in aligned], enu))
         n_meta = write_metashape_reference(out / 'metashape_reference.csv', survey.cameras, enu)
+        stamps = sorted(run.prior_poses)
+        write_cameras_csv(out / 'priors.csv', camera_rows(
+            stamps, [run.prior_poses[t] for t in stamps], enu))
     n_ties = write_tie_points_csv(out / 'tie_points.csv', tie_rows(survey.tie_points))
     n_img, n_pts = write_colmap_text(out / 'colmap', survey.cameras, survey.tie_points,
                                      run.intrinsics) if run.intrinsics else (0, 0)
@@ -152,6 +161,9 @@ def _write_exports(out: Path, run: _Run, survey: Any, *, refinement_s: float, tr
                         truncated=truncated, note=note)
     write_summary(out, summary)
     print(format_table(summary), file=sys.stderr)
+    intrinsics = next(iter(run.intrinsics.values()), None)
+    write_report(out, out / 'report.html', intrinsics=intrinsics,
+                 title=f'pv_thermal_matcher: {out.name}', note=note)
     return {'cameras_csv_rows': n_cams, 'tie_points_csv_rows': n_ties,
             'metashape_rows': n_meta, 'colmap_images': n_img, 'colmap_points': n_pts}
 

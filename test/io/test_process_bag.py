@@ -45,6 +45,10 @@ def test_process_bag_writes_every_output_and_aligns_the_images(run):
     # Adjustments stay within the GNSS error (metres would mean a block off its GNSS).
     assert max(summary['adjustment_rms_m']) < 1.0
     assert 'Aligned images' in (out / 'summary.md').read_text()
+    priors = read_cameras_csv(out / 'priors.csv')
+    assert {p.stamp_ns for p in priors} == stamps
+    html = (out / 'report.html').read_text()
+    assert html.count('data:image/png;base64,') >= 4 and str(IMAGES) in html
 
 
 def test_cameras_are_close_to_the_truth_after_a_similarity(run):
