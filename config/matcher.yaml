@@ -189,6 +189,8 @@ matcher_node:
     flight_height_m: 40.0
     # weight of each image's tie-point height estimate
     ground_height_update_weight: 0.3
+    # predict_from_refined_poses (bool; see PipelineConfig)
+    predict_from_refined_poses: false
     # both bracketing fixes within this of the image (5-10 Hz GNSS)
     sync.gnss_tolerance_s: 0.5
     # both bracketing attitudes within this (10-50 Hz)

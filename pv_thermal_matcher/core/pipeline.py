@@ -30,6 +30,11 @@ class PipelineConfig:
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
     flight_height_m: float = 40.0  # first image's height above ground: the initial ground height
     ground_height_update_weight: float = 0.3  # weight of each image's tie-point height estimate
+    # Predict matches from the raw GNSS/attitude priors (False) or from the smoother's current
+    # poses of the window images (True). Priors: on a 298-image survey with 98-image strips the
+    # incremental solution drifted along the strips, predictions from it locked onto whole-module
+    # shifts (82 % pair precision, 2 m camera error) where the priors gave 99.96 % and 0.12 m.
+    predict_from_refined_poses: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.frontend, FrontendConfig) or \
@@ -99,8 +104,11 @@ class Pipeline:
             if self._ground_height_m is None:
                 self._ground_height_m = float(frame.prior.pose.position_enu_m[2]
                                               - self.config.flight_height_m)
-            refined = {e.stamp_ns: e.pose for e in
-                       self.smoother.camera_estimates(self.frontend.window_stamps) if e.aligned}
+            refined = {}
+            if self.config.predict_from_refined_poses:
+                refined = {e.stamp_ns: e.pose for e in
+                           self.smoother.camera_estimates(self.frontend.window_stamps)
+                           if e.aligned}
             out = self.frontend.process(frame, ground_height_m=self._ground_height_m,
                                         refined_poses=refined)
             stats = out.stats

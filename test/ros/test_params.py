@@ -9,6 +9,7 @@ from pv_thermal_matcher.core.config import SyncConfig, flatten
 from pv_thermal_matcher.core.errors import ConfigError
 from pv_thermal_matcher.ros.params import (
     NodeConfig,
+    defaults_yaml,
     parameter_specs,
     pipeline_config_class,
     settings_from_values,
@@ -46,3 +47,8 @@ def test_preset_names_only_known_parameters_and_validates():
 def test_bad_values_are_refused_naming_the_field(name, value, needle):
     with pytest.raises(ConfigError, match=needle):
         settings_from_values({name: value})
+
+
+def test_preset_holds_every_parameter_at_its_current_default():
+    # Regenerate with: python -m pv_thermal_matcher.ros.params > config/matcher.yaml
+    assert PRESET.read_text() == defaults_yaml()
