@@ -56,14 +56,16 @@ fi
 PY="$VENV/bin/python"
 
 # 2. pinned dependencies
-REQS=("$ROOT/requirements/runtime.txt" "$ROOT/requirements/build.txt" "$ROOT/requirements/test.txt")
+# bench.txt (pycolmap, the peer) is not a runtime dependency; the tests and benchmarks use it.
+REQS=("$ROOT/requirements/runtime.txt" "$ROOT/requirements/build.txt" "$ROOT/requirements/test.txt"
+      "$ROOT/requirements/bench.txt")
 deps_hash="$(hash_of "${REQS[@]}")"
 if ! stamp_ok deps "$deps_hash"; then
   say "installing pinned dependencies (about a minute on a fresh machine)"
   "$PY" -m pip install --quiet --disable-pip-version-check --upgrade pip
   "$PY" -m pip install --quiet --disable-pip-version-check \
     -r "$ROOT/requirements/runtime.txt" -r "$ROOT/requirements/build.txt" \
-    -r "$ROOT/requirements/test.txt"
+    -r "$ROOT/requirements/test.txt" -r "$ROOT/requirements/bench.txt"
   stamp_write deps "$deps_hash"
   rm -f "$VENV/.stamp-msgs"  # a new rosidl must rebuild the messages
 fi
