@@ -4,8 +4,21 @@ from __future__ import annotations
 
 import sys
 
+USAGE = """usage: matcher_node [--ros-args [-p NAME:=VALUE] [--params-file FILE] [-r FROM:=TO]]
+
+The live pv_thermal_matcher node: subscribes to thermal images, camera_info, GNSS and attitude,
+publishes tie points, frame stats, camera poses, the tie-point cloud and diagnostics, and logs them
+to MCAP (parameter mcap_log_path). Every parameter with its default and meaning:
+config/matcher.yaml (python -m pv_thermal_matcher.ros.params). Topics: README.md.
+"""
+
 
 def main(args: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if args is None else args
+    user_args = argv[:argv.index('--ros-args')] if '--ros-args' in argv else argv
+    if any(a in ('-h', '--help') for a in user_args):
+        print(USAGE, end='')
+        return 0
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
