@@ -92,8 +92,7 @@ class _Run:
         self.pipeline = Pipeline(pipeline_config)
         self.assembler = FrameAssembler(sync_config)
         self.log = log
-        self.priors: dict[int, Any] = {}
-        self.prior_poses: dict[int, Any] = {}
+        self.prior_poses: dict[int, Any] = {}  # stamp_ns -> the image's GNSS/attitude CameraPose
         self.intrinsics: dict[int, Any] = {}
         self.images = 0
         self.decode_errors = 0
@@ -124,7 +123,6 @@ class _Run:
 
     def process(self, frame: Any) -> None:
         result = self.pipeline.process(frame)
-        self.priors[frame.stamp_ns] = frame.prior.pose.position_enu_m
         self.prior_poses[frame.stamp_ns] = frame.prior.pose
         self.intrinsics[frame.stamp_ns] = frame.intrinsics
         self.images += 1
@@ -156,7 +154,9 @@ def _write_exports(out: Path, run: _Run, survey: Any, *, refinement_s: float, tr
                                      run.intrinsics) if run.intrinsics else (0, 0)
     write_frame_stats_csv(out / 'frame_stats.csv', survey.frame_stats)
     total_obs, _ = run.pipeline.smoother.observation_counts()
-    summary = summarize(survey, run.priors, tie_points_total=run.pipeline.smoother.track_count,
+    prior_positions = {t: pose.position_enu_m for t, pose in run.prior_poses.items()}
+    summary = summarize(survey, prior_positions,
+                        tie_points_total=run.pipeline.smoother.track_count,
                         observations_total=total_obs, refinement_s=refinement_s,
                         truncated=truncated, note=note)
     write_summary(out, summary)
