@@ -56,6 +56,13 @@ class TrackBook:
     def __len__(self) -> int:
         return len(self._by_image)
 
+    def share_an_image(self, track_a: int, track_b: int) -> bool:
+        """True when both tracks are observed in one window image: then they are two
+        different points (a feature belongs to one track per image). Tracks that do not share
+        an image may be the same point seen from two parts of the survey that meet here."""
+        return any(track_a in tracks and track_b in tracks
+                   for tracks in self._tracks_in_image.values())
+
     def link(self, old_stamp: int, old_key: FeatureKey, old_uv: tuple[float, float],
              new_stamp: int, new_key: FeatureKey, new_uv: tuple[float, float],
              kind: TieKind) -> list[TrackObservation]:
