@@ -91,6 +91,10 @@ matcher_node:
     frontend.matching.min_line_ties_for_points: 12
     # frontend.matching.pair_conflicts_min (int; see PipelineConfig)
     frontend.matching.pair_conflicts_min: 5
+    # frontend.matching.chain_offsets (bool; see PipelineConfig)
+    frontend.matching.chain_offsets: true
+    # frontend.matching.offset_tolerance_m (float; see PipelineConfig)
+    frontend.matching.offset_tolerance_m: 0.4
     # paper's delta_1: longer/shorter - 1 above this -> rejected
     frontend.criteria.length_ratio_max: 0.1
     # paper's delta_2: ||k1| - |k2|| above this -> rejected

@@ -226,6 +226,12 @@ class MatchConfig:
     # A pair whose ties contradict the other pairs of the image at least this often (and more
     # often than they confirm them) is misaligned by a repetition and dropped whole.
     pair_conflicts_min: int = 5
+    # Footprint offsets (core.offsets): each pair's alignment measures the priors' horizontal
+    # error; chained nearest-in-time first, the later pairs are predicted from corrected poses,
+    # and a pair whose implied offset disagrees with the image's consensus by more than this
+    # (m; a module is 1 m) is rejected as misaligned.
+    chain_offsets: bool = True
+    offset_tolerance_m: float = 0.4
 
     def __post_init__(self) -> None:
         check_range(self, 'search_radius_min_px', 0.0)
@@ -249,6 +255,10 @@ class MatchConfig:
         check_range(self, 'relative_position_sigma_m', 0.0, 100.0, low_open=True)
         check_range(self, 'relative_attitude_sigma_deg', 0.0, 30.0, low_open=True)
         check_range(self, 'refined_point_gate_px', 0.5, 100.0)
+        check_range(self, 'offset_tolerance_m', 0.0, 100.0, low_open=True)
+        if not isinstance(self.chain_offsets, bool):
+            msg = f'MatchConfig.chain_offsets must be true or false, got {self.chain_offsets!r}'
+            raise ConfigError(msg)
         check_range(self, 'min_line_ties_for_points', 6, 100000)
         check_range(self, 'pair_conflicts_min', 1, 100000)
 

@@ -39,6 +39,7 @@ from .matching import (
     prior_sigma_px,
 )
 from .neighbours import StripTracker, predicted_footprint, select_neighbours
+from .offsets import Offset, OffsetBook, consensus, corrected_pose, ground_shift_m
 from .points import PointFeatures, detect_points
 from .tracks import TrackBook, TrackObservation
 from .types import Frame, FrameStats, NeighbourStats, PosePrior, TieKind
@@ -78,6 +79,10 @@ class _Ties:
     uv_a: np.ndarray
     uv_b: np.ndarray
     kinds: list
+    h_ab: np.ndarray | None = None  # the pair's refined mapping (None: no alignment)
+
+    def drop(self) -> _Ties:
+        return _Ties([], [], self.uv_a[:0], self.uv_b[:0], [], self.h_ab)
 
 
 class Frontend:
@@ -92,6 +97,7 @@ class Frontend:
         self._window: OrderedDict[int, _Stored] = OrderedDict()
         self._tracks = TrackBook()
         self._strips = StripTracker(config.neighbours, config.criteria)
+        self._offsets = OffsetBook()
 
     def _ms(self, t0: float) -> float:
         return (self._clock() - t0) * 1e3
@@ -108,6 +114,7 @@ class Frontend:
         """Drop an image from the window (its tracks keep their ids; it gets no new matches)."""
         self._window.pop(stamp_ns, None)
         self._tracks.forget(stamp_ns)
+        self._offsets.forget(stamp_ns)
 
     def process(self, frame: Frame, *, ground_height_m: float,
                 refined_poses: Mapping[int, CameraPose] | None = None) -> FrontendOutput:
@@ -197,6 +204,13 @@ class Frontend:
                                               cfg.criteria)
         stats.rejected_footprint_overlap = rejected
         self._tracks.add_image(new.stamp_ns)
+        chain = cfg.mode != 'sift_baseline' and cfg.matching.chain_offsets and not refined
+        if chain:
+            # Nearest in time first: the best predicted pairs fix the offset the later ones
+            # (the adjacent strip, minutes apart) are predicted with.
+            choices = sorted(choices, key=lambda c: (abs(c.stamp_ns - new.stamp_ns), c.stamp_ns))
+        offset_b = self._start_offset() if chain else None
+        measured: list[tuple[int, int, np.ndarray]] = []  # (pair index, family, offset of b)
         pair_ties: list[tuple[_Stored, _Ties, NeighbourStats]] = []
         for choice in choices:
             old = self._window[choice.stamp_ns]
@@ -205,9 +219,28 @@ class Frontend:
             pose_a = self._pose_of(old, refined)
             if cfg.mode == 'sift_baseline':
                 ties = self._baseline_pair(old, new, stats, nstats)
+            elif chain:
+                offset_a = self._offsets.get(old.stamp_ns)
+                # Corrected only within one family; otherwise the raw priors (no offsets).
+                same = offset_a is not None and offset_a.measured and \
+                    offset_a.family == offset_b.family
+                used_a = offset_a.en_m if same else np.zeros(2)
+                used_b = offset_b.en_m if same else np.zeros(2)
+                pose_a, pose_bc = corrected_pose(pose_a, used_a), corrected_pose(pose_b, used_b)
+                ties = self._pair(old, new, pose_a, pose_bc, ground_height_m, stats, nstats)
+                delta = self._measured_shift(ties, nstats, pose_a, pose_bc, old, new,
+                                             ground_height_m)
+                if delta is not None and offset_a is not None and offset_a.measured:
+                    cand = offset_a.en_m + delta + used_b - used_a
+                    measured.append((len(pair_ties), offset_a.family, cand))
+                    offset_b = self._updated_offset(offset_b, measured)
             else:
                 ties = self._pair(old, new, pose_a, pose_b, ground_height_m, stats, nstats)
             pair_ties.append((old, ties, nstats))
+        if chain:
+            t0 = self._clock()
+            self._settle_offsets(new.stamp_ns, offset_b, measured, pair_ties, stats)
+            stats.time_criteria_ms += self._ms(t0)
         if cfg.mode != 'sift_baseline' and cfg.criteria.use_coordinate_difference:
             t0 = self._clock()
             pair_ties = self._consistent_pairs(pair_ties, stats)
@@ -222,6 +255,67 @@ class Frontend:
         while len(self._window) > cfg.neighbours.window_images:
             self.forget(next(iter(self._window)))
         return observations
+
+    # -- footprint offsets (core.offsets) ----------------------------------------------------
+
+    def _start_offset(self) -> Offset:
+        """A new image's guess: the newest window image's offset, in its family (the errors
+        are correlated in time); a family of its own for the first image."""
+        newest = self._offsets.get(next(reversed(self._window))) if self._window else None
+        if newest is not None:
+            return Offset(newest.en_m.copy(), newest.family)
+        return Offset(np.zeros(2), self._offsets.new_family())
+
+    def _measured_shift(self, ties: _Ties, nstats: NeighbourStats, pose_a: CameraPose,
+                        pose_b: CameraPose, old: _Stored, new: _Stored,
+                        ground_height_m: float) -> np.ndarray | None:
+        """The ground correction an accepted pair measured, or None (not matched, too few ties)."""
+        mc = self._config.matching
+        if not nstats.matched or ties.h_ab is None or \
+                len(ties.keys_b) < mc.min_line_ties_for_points:
+            return None
+        plane = ground_height_m + mc.feature_height_m
+        h_pred = predicted_mapping(pose_a, pose_b, old.intrinsics, new.intrinsics, plane)
+        if h_pred is None:
+            return None
+        return ground_shift_m(h_pred, ties.h_ab, pose_b, new.intrinsics, plane)
+
+    def _updated_offset(self, offset_b: Offset, measured: list) -> Offset:
+        """The new image's offset after one more accepted pair: the consensus of its family's
+        measurements; the first measurement decides the family."""
+        if not any(f == offset_b.family for _, f, _ in measured):
+            _, family, first = measured[0]
+            return Offset(first, family, measured=True)
+        mine = [c for _, f, c in measured if f == offset_b.family]
+        agreed, _ = consensus(mine, self._config.matching.offset_tolerance_m)
+        return Offset(agreed, offset_b.family, measured=True)
+
+    def _settle_offsets(self, stamp_ns: int, offset_b: Offset, measured: list,
+                        pair_ties: list, stats: FrameStats) -> None:
+        """Reject the pairs whose offset disagrees with their family's consensus (misaligned
+        by a repetition), store the new image's offset and merge the families it ties."""
+        tol = self._config.matching.offset_tolerance_m
+        agreed: dict[int, np.ndarray] = {}
+        for family in dict.fromkeys(f for _, f, _ in measured):
+            rows = [(i, c) for i, f, c in measured if f == family]
+            value, ok = consensus([c for _, c in rows], tol)
+            if sum(ok) >= 2 or family == offset_b.family:
+                agreed[family] = value
+            for (i, _), good in zip(rows, ok):
+                if not good:
+                    old, ties, nstats = pair_ties[i]
+                    stats.rejected_coordinate_difference += len(ties.keys_b)
+                    nstats.matched = False
+                    nstats.accepted_line_matches = nstats.accepted_point_matches = 0
+                    pair_ties[i] = (old, ties.drop(), nstats)
+        if offset_b.family in agreed:
+            offset_b = Offset(agreed[offset_b.family], offset_b.family, measured=True)
+        else:  # tied to no family: the root of a new one, its reference by definition
+            offset_b = Offset(np.zeros(2), self._offsets.new_family(), measured=True)
+        for family, value in agreed.items():
+            if family != offset_b.family:
+                self._offsets.merge(offset_b.family, family, offset_b.en_m - value)
+        self._offsets.set(stamp_ns, offset_b)
 
     def _pair(self, old: _Stored, new: _Stored, pose_a: CameraPose, pose_b: CameraPose,
               ground_height_m: float, stats: FrameStats, nstats: NeighbourStats) -> _Ties:
@@ -295,7 +389,7 @@ class Frontend:
         nstats.accepted_point_matches = int(keep[len(li):].sum())
         stats.time_criteria_ms += self._ms(t0)
         return _Ties([keys_a[i] for i in idx], [keys_b[i] for i in idx], uv_a[idx], uv_b[idx],
-                     [kinds[i] for i in idx])
+                     [kinds[i] for i in idx], None if m.align_margin < margin_min else m.h_ab)
 
     def _line_criteria(self, old: _Stored, new: _Stored, m: PairMatches,
                        stats: FrameStats) -> np.ndarray:
@@ -334,8 +428,11 @@ class Frontend:
         A pair aligned one module or row off passes every per-pair test (its displacement is
         consistent, its rays intersect), but its ties then claim existing tracks for the wrong
         features of the new image: a stored feature's track is proposed for a different new
-        feature than another pair proposes, or the same new feature gets two tracks. A pair
-        with at least ``pair_conflicts_min`` such contradictions and more of them than
+        feature than another pair proposes, or the same new feature gets two tracks that are
+        observed together in some image (two different points). Two tracks that never share
+        an image are no contradiction: they are the same point reached from two parts of the
+        survey that meet in this image (a strip-end turn chain and the next strip). A pair
+        with at least ``pair_conflicts_min`` contradictions and more of them than
         confirmations is rejected whole.
         """
         proposals = []
@@ -348,6 +445,14 @@ class Frontend:
             proposals.append(mine)
         alive = set(range(len(pair_ties)))
         floor = self._config.matching.pair_conflicts_min
+        distinct: dict[tuple[int, int], bool] = {}
+
+        def two_points(t1: int, t2: int) -> bool:
+            key = (min(t1, t2), max(t1, t2))
+            if key not in distinct:
+                distinct[key] = self._tracks.share_an_image(t1, t2)
+            return distinct[key]
+
         # Remove the most contradicted pair first and count again: a misaligned pair
         # contradicts every good pair, the good pairs contradict only it.
         while True:
@@ -363,7 +468,8 @@ class Frontend:
                 for kb, track in proposals[p]:
                     if by_key[kb][track] - {p}:
                         agree += 1
-                    if any(q - {p} for t, q in by_key[kb].items() if t != track) or any(
+                    if any(q - {p} and two_points(t, track) for t, q in by_key[kb].items()
+                           if t != track) or any(
                             q - {p} for k, q in by_track[track].items() if k != kb):
                         conflict += 1
                 if conflict >= floor and conflict - agree > worst_margin:
