@@ -127,7 +127,8 @@ class Pipeline:
         return FrameResult(stamp, stats, tie_points, cameras)
 
     def _update_ground_height(self) -> None:
-        h = self.smoother.ground_height_m()
+        h = self.smoother.ground_height_m(
+            prior_frame=not self.config.predict_from_refined_poses)
         if h is None or self._ground_height_m is None:
             return
         w = self.config.ground_height_update_weight

@@ -231,10 +231,23 @@ class Smoother:
                 used += sum(t.active)
         return total, used
 
-    def ground_height_m(self, recent_images: int = 5) -> float | None:
-        """Median height of the tie points seen by the newest images (None before any)."""
-        heights = [self._tracks[tid].point[2] for c in self._cams[-recent_images:]
-                   for tid in c.tracks if self._tracks[tid].point is not None]
+    def ground_height_m(self, recent_images: int = 5, *, prior_frame: bool = False
+                        ) -> float | None:
+        """Median height (ENU up, m) of the tie points seen by the newest images (None before
+        any).
+
+        ``prior_frame``: the height in the GNSS/attitude priors' datum instead of the
+        solution's: each image's prior altitude minus its adjusted height above the tie point.
+        A frontend that predicts from the priors needs the ground where the priors put it; the
+        incremental solution's datum can drift from the priors' along a long strip.
+        """
+        heights = []
+        for c in self._cams[-recent_images:]:
+            shift = 0.0
+            if prior_frame:
+                shift = float(c.prior.pose.position_enu_m[2] - c.pose.translation()[2])
+            heights.extend(self._tracks[tid].point[2] + shift for tid in c.tracks
+                           if self._tracks[tid].point is not None)
         return float(np.median(heights)) if heights else None
 
     # ------------------------------------------------------------------------------------------
