@@ -4,7 +4,8 @@ For each survey (``default``: the simulator's default dense station; ``utility``
 row spacing with the rows rotated against the flight lines) and each mode (``ours``: points +
 lines + criteria; ``sift``: ``FrontendConfig(mode='sift_baseline')``, the paper's SIFT row) the
 frontend runs frame by frame on the simulator's images with the simulator's PRIOR poses (noisy
-GNSS/attitude; the true poses are used only by the evaluator). Each run writes
+GNSS/attitude; the true poses are used only by the evaluator) and the ground height the pipeline
+starts from (first prior altitude minus the flight height, in the priors' datum). Each run writes
 ``tie_points.csv`` and ``cameras.csv`` (prior poses) into ``OUT/<survey>/<mode>/``, the truth into
 ``OUT/<survey>/truth/``, and is scored by ``sim.evaluate.evaluate_run``.
 
@@ -36,6 +37,7 @@ import numpy as np
 
 from pv_thermal_matcher.core.config import FrontendConfig
 from pv_thermal_matcher.core.frontend import Frontend
+from pv_thermal_matcher.core.pipeline import PipelineConfig
 from pv_thermal_matcher.io.exports import (
     TieRow,
     camera_rows,
@@ -78,8 +80,11 @@ def run_frontend(survey, config: FrontendConfig, limit: int | None = None,
     observations, feature_ms, match_ms, rss = [], [], [], []
     errors = n_obs = 0
     n = len(survey) if limit is None else min(limit, len(survey))
+    # The ground where the pipeline starts it: the first prior's altitude minus the flight
+    # height (the priors' datum, GNSS height offset included; not the truth's).
+    ground_m = float(survey.prior(0).pose.position_enu_m[2] - PipelineConfig().flight_height_m)
     for i, frame in enumerate(survey.frames(range(n))):
-        out = frontend.process(frame.as_frame(), ground_height_m=survey.mean_ground_height_m)
+        out = frontend.process(frame.as_frame(), ground_height_m=ground_m)
         s = out.stats
         errors += bool(s.error)
         if keep_observations:
