@@ -11,7 +11,8 @@ the discontinuity count as what the pixel may see, too; so a panel corner matche
 is correct whichever side of the edge the rays fall. Visibility: the ray of the projected pixel
 must meet the point within ``max(0.05 m, 3 pixel footprints)``.
 
-Reported: pair precision (overall, within a strip, across strips, with a turn image), tracks,
+Reported: pair precision (overall, within a strip, across strips, with a turn image, on elevated
+structures more than 4 m above the terrain such as rooftop arrays, at ground level), tracks,
 observations, images with tie points, tracks with every pair correct, and observations whose
 stamp the truth does not know.
 
@@ -52,12 +53,14 @@ class EvalConfig:
     edge_radius_px: float = 2.0
     depth_jump_m: float = 0.1
     max_track_observations: int = 60  # longer tracks: pairs of the first 60 observations only
+    elevated_height_m: float = 4.0  # above the terrain: elevated (panel tops are <= 2.6 m)
 
     def __post_init__(self) -> None:
         check_range(self, 'tolerance_px', 0.0, 100.0, low_open=True)
         check_range(self, 'edge_radius_px', 0.0, 20.0)
         check_range(self, 'depth_jump_m', 0.0, 100.0, low_open=True)
         check_range(self, 'max_track_observations', 2, 100000)
+        check_range(self, 'elevated_height_m', 0.0, 1000.0, low_open=True)
 
 
 _RING = np.array([[math.cos(a), math.sin(a)] for a in np.arange(8) * math.pi / 4])
@@ -157,6 +160,22 @@ def _pairs(ties: Sequence[TieRow], known: set[int], max_obs: int
     return stamps, uv, track, np.stack([ia_arr, ib_arr], axis=1)
 
 
+def _on_elevated_structures(truth: GroundTruth, stamps: np.ndarray, uv: np.ndarray,
+                            config: EvalConfig) -> np.ndarray:
+    """Per observation: does its pixel see a surface more than ``elevated_height_m`` above the
+    terrain (rooftop arrays, buildings, trees)? There a plane prediction at the mean ground
+    height is off by whole modules."""
+    out = np.zeros(len(stamps), dtype=bool)
+    for stamp in np.unique(stamps):
+        sel = np.nonzero(stamps == stamp)[0]
+        hit = truth.raycast(int(stamp), uv[sel])
+        ok = np.isfinite(hit).all(axis=1)
+        ground = np.full(len(sel), np.inf)
+        ground[ok] = truth.scene.terrain.height(hit[ok, 0], hit[ok, 1])
+        out[sel[ok]] = hit[ok, 2] - ground[ok] > config.elevated_height_m
+    return out
+
+
 def _ratio(num: int, den: int) -> float:
     return float(num) / den if den else float('nan')
 
@@ -191,6 +210,7 @@ def tie_point_metrics(truth: GroundTruth, ties: Sequence[TieRow],
     turn = (sa < 0) | (sb < 0)
     within = ~turn & (sa == sb)
     across = ~turn & (sa != sb)
+    elevated = _on_elevated_structures(truth, stamps, uv, config)[pairs[:, 0]]
     bad_tracks = set(track[pairs[~correct, 0]].tolist())
     n_tracks = len(set(track.tolist()))
     ids, counts = np.unique(track, return_counts=True)
@@ -207,6 +227,11 @@ def tie_point_metrics(truth: GroundTruth, ties: Sequence[TieRow],
                pair_precision_across_strips=_ratio(correct[across].sum(), across.sum()),
                pairs_with_turn_image=int(turn.sum()),
                pair_precision_with_turn_image=_ratio(correct[turn].sum(), turn.sum()),
+               pairs_on_elevated_structures=int(elevated.sum()),
+               pair_precision_on_elevated_structures=_ratio(correct[elevated].sum(),
+                                                            elevated.sum()),
+               pair_precision_at_ground_level=_ratio(correct[~elevated].sum(),
+                                                     (~elevated).sum()),
                tracks_all_pairs_correct=_ratio(n_tracks - len(bad_tracks), n_tracks),
                pair_precision_by_track_length=by_length)
     return out
@@ -378,7 +403,9 @@ def format_report(result: dict) -> str:
         for key in ('observations', 'tracks', 'images_with_tie_points', 'pairs', 'pairs_correct',
                     'pair_precision', 'pair_precision_within_strip',
                     'pair_precision_across_strips', 'pair_precision_with_turn_image',
-                    'tracks_all_pairs_correct', 'observations_unknown_stamp'):
+                    'pairs_on_elevated_structures', 'pair_precision_on_elevated_structures',
+                    'pair_precision_at_ground_level', 'tracks_all_pairs_correct',
+                    'observations_unknown_stamp'):
             if key in tp:
                 lines.append(f'  {key:<32} {_f(tp[key])}')
         for label, value in tp.get('pair_precision_by_track_length', {}).items():

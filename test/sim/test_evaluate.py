@@ -143,3 +143,34 @@ def test_truth_rebuilt_differently_is_refused(dense_survey, truth_dir, tmp_path)
     (bad / 'scene.json').write_text(json.dumps(doc))
     with pytest.raises(InputError, match='check points'):
         load_truth(bad)
+
+
+
+def test_pairs_on_rooftop_arrays_are_reported_apart():
+    """Rooftop arrays stand metres above the terrain, where a plane prediction at the mean ground
+    height is off by whole modules: the evaluator reports them apart from ground-level pairs.
+    Images 6-7 of this survey look at a building with a rooftop array, 100-101 at ground rows."""
+    from pv_thermal_matcher.sim.evaluate import tie_point_metrics
+    from pv_thermal_matcher.sim.flight import FlightConfig
+    from pv_thermal_matcher.sim.survey import SurveyConfig, simulate
+    sv = simulate(SurveyConfig(layout='dense', seed=0,
+                               flight=FlightConfig(strips=6, images_per_strip=165)))
+    truth, stamps = sv.truth, sv.stamps_ns
+    rng = np.random.default_rng(0)
+    for i, elevated in ((6, True), (100, False)):
+        a, b = int(stamps[i]), int(stamps[i + 1])
+        uv = rng.uniform([0, 0], [639, 511], (300, 2))
+        pts = truth.raycast(a, uv)
+        vis = truth.visible(b, pts)
+        uv_b, _ = truth.project(b, pts[vis])
+        rows = []
+        for k, (ua, ub) in enumerate(zip(uv[vis], uv_b, strict=True)):
+            rows += [TieRow(k, a, *ua), TieRow(k, b, *ub)]
+        tp = tie_point_metrics(truth, rows)
+        assert tp['pair_precision'] == 1.0
+        if elevated:
+            assert tp['pairs_on_elevated_structures'] > 0.5 * tp['pairs']
+            assert tp['pair_precision_on_elevated_structures'] == 1.0
+        else:
+            assert tp['pairs_on_elevated_structures'] == 0
+            assert tp['pair_precision_at_ground_level'] == 1.0
