@@ -95,6 +95,8 @@ matcher_node:
     frontend.matching.chain_offsets: true
     # frontend.matching.offset_tolerance_m (float; see PipelineConfig)
     frontend.matching.offset_tolerance_m: 0.4
+    # frontend.matching.offset_predictions (bool; see PipelineConfig)
+    frontend.matching.offset_predictions: true
     # paper's delta_1: longer/shorter - 1 above this -> rejected
     frontend.criteria.length_ratio_max: 0.1
     # paper's delta_2: ||k1| - |k2|| above this -> rejected

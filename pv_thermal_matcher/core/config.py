@@ -232,6 +232,9 @@ class MatchConfig:
     # (m; a module is 1 m) is rejected as misaligned.
     chain_offsets: bool = True
     offset_tolerance_m: float = 0.4
+    # Predict the later pairs from poses corrected by the offsets (True) or from the raw priors
+    # (False: offsets only judge the pairs).
+    offset_predictions: bool = True
 
     def __post_init__(self) -> None:
         check_range(self, 'search_radius_min_px', 0.0)
@@ -256,9 +259,10 @@ class MatchConfig:
         check_range(self, 'relative_attitude_sigma_deg', 0.0, 30.0, low_open=True)
         check_range(self, 'refined_point_gate_px', 0.5, 100.0)
         check_range(self, 'offset_tolerance_m', 0.0, 100.0, low_open=True)
-        if not isinstance(self.chain_offsets, bool):
-            msg = f'MatchConfig.chain_offsets must be true or false, got {self.chain_offsets!r}'
-            raise ConfigError(msg)
+        for name in ('chain_offsets', 'offset_predictions'):
+            if not isinstance(getattr(self, name), bool):
+                msg = f'MatchConfig.{name} must be true or false, got {getattr(self, name)!r}'
+                raise ConfigError(msg)
         check_range(self, 'min_line_ties_for_points', 6, 100000)
         check_range(self, 'pair_conflicts_min', 1, 100000)
 

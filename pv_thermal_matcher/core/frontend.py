@@ -222,8 +222,8 @@ class Frontend:
             elif chain:
                 offset_a = self._offsets.get(old.stamp_ns)
                 # Corrected only within one family; otherwise the raw priors (no offsets).
-                same = offset_a is not None and offset_a.measured and \
-                    offset_a.family == offset_b.family
+                same = cfg.matching.offset_predictions and offset_a is not None and \
+                    offset_a.measured and offset_a.family == offset_b.family
                 used_a = offset_a.en_m if same else np.zeros(2)
                 used_b = offset_b.en_m if same else np.zeros(2)
                 pose_a, pose_bc = corrected_pose(pose_a, used_a), corrected_pose(pose_b, used_b)
