@@ -30,6 +30,15 @@ class PipelineConfig:
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
     flight_height_m: float = 40.0  # first image's height above ground: the initial ground height
     ground_height_update_weight: float = 0.3  # weight of each image's tie-point height estimate
+    # The ground follows the terrain, not every roof or a bad live pose: the estimate is a low
+    # percentile of the recent tie points' heights (panel corners stand 0.6-2.6 m up, ground
+    # points at 0), and after the first images it moves at most ``ground_height_max_step_m``
+    # per image. Measured on a 1000-image survey with rooftop arrays: the unbounded median
+    # followed the roofs and swung from -23 to +13 m around a ground at 4.9 m (pair precision
+    # 84 %).
+    ground_height_percentile: float = 20.0
+    ground_height_free_images: int = 5
+    ground_height_max_step_m: float = 0.1
     # Predict matches from the raw GNSS/attitude priors (False) or from the smoother's current
     # poses of the window images (True). Priors: on a 298-image survey with 98-image strips the
     # incremental solution drifted along the strips, predictions from it locked onto whole-module
@@ -43,6 +52,9 @@ class PipelineConfig:
             raise ConfigError(msg)
         check_range(self, 'flight_height_m', 0.0, 10000.0, low_open=True)
         check_range(self, 'ground_height_update_weight', 0.0, 1.0)
+        check_range(self, 'ground_height_percentile', 0.0, 100.0)
+        check_range(self, 'ground_height_free_images', 0, 1000000)
+        check_range(self, 'ground_height_max_step_m', 0.0, 1000.0)
 
 
 def _check_frame(frame: Frame) -> None:
@@ -74,6 +86,7 @@ class Pipeline:
             post_adjustment_rmse_factor=config.frontend.criteria.post_adjustment_rmse_factor)
         self._stats: dict[int, FrameStats] = {}
         self._ground_height_m: float | None = None
+        self._ground_updates = 0
         self.errors = 0  # frames that failed and were counted
 
     @property
@@ -127,12 +140,17 @@ class Pipeline:
         return FrameResult(stamp, stats, tie_points, cameras)
 
     def _update_ground_height(self) -> None:
-        h = self.smoother.ground_height_m(
-            prior_frame=not self.config.predict_from_refined_poses)
+        cfg = self.config
+        h = self.smoother.ground_height_m(prior_frame=not cfg.predict_from_refined_poses,
+                                          percentile=cfg.ground_height_percentile)
         if h is None or self._ground_height_m is None:
             return
-        w = self.config.ground_height_update_weight
-        self._ground_height_m = (1.0 - w) * self._ground_height_m + w * h
+        step = cfg.ground_height_update_weight * (h - self._ground_height_m)
+        if self._ground_updates >= cfg.ground_height_free_images:
+            step = float(np.clip(step, -cfg.ground_height_max_step_m,
+                                 cfg.ground_height_max_step_m))
+        self._ground_height_m += step
+        self._ground_updates += 1
 
     def finish(self) -> SurveyResult:
         """Global refinement (batch LM over all images and tie points, post-adjustment

@@ -231,10 +231,10 @@ class Smoother:
                 used += sum(t.active)
         return total, used
 
-    def ground_height_m(self, recent_images: int = 5, *, prior_frame: bool = False
-                        ) -> float | None:
-        """Median height (ENU up, m) of the tie points seen by the newest images (None before
-        any).
+    def ground_height_m(self, recent_images: int = 5, *, prior_frame: bool = False,
+                        percentile: float = 50.0) -> float | None:
+        """Height (ENU up, m) of the tie points seen by the newest images at ``percentile``
+        (the median by default; None before any).
 
         ``prior_frame``: the height in the GNSS/attitude priors' datum instead of the
         solution's: each image's prior altitude minus its adjusted height above the tie point.
@@ -248,7 +248,7 @@ class Smoother:
                 shift = float(c.prior.pose.position_enu_m[2] - c.pose.translation()[2])
             heights.extend(self._tracks[tid].point[2] + shift for tid in c.tracks
                            if self._tracks[tid].point is not None)
-        return float(np.median(heights)) if heights else None
+        return float(np.percentile(heights, percentile)) if heights else None
 
     # ------------------------------------------------------------------------------------------
     # Incremental update

@@ -86,14 +86,30 @@ def test_ground_height_starts_from_the_flight_height_and_follows_the_tie_points(
                                                                                   survey):
     pipe, _, _ = processed
     # The estimate lives in the frame of the priors (it carries the GNSS height offset) and
-    # follows the surfaces the tie points lie on (ground and panel tops, a few metres up).
+    # follows the low part of the surfaces the tie points lie on (ground and panel edges).
     offset = np.mean([survey.prior(i).pose.position_enu_m[2] - p.position_enu_m[2]
                       for i, p in enumerate(survey.true_poses)])
-    assert -0.5 < pipe.ground_height_m - (survey.mean_ground_height_m + offset) < 4.5
+    assert -1.0 < pipe.ground_height_m - (survey.mean_ground_height_m + offset) < 3.0
     fresh = Pipeline(PipelineConfig(flight_height_m=35.0))
     frame: Frame = survey.frame(0).as_frame()
     fresh.process(frame)
     assert fresh.ground_height_m == pytest.approx(frame.prior.pose.position_enu_m[2] - 35.0)
+
+
+def test_ground_height_is_a_low_percentile_and_moves_in_bounded_steps(processed, survey):
+    pipe, _, _ = processed
+    low = pipe.smoother.ground_height_m(prior_frame=True, percentile=20.0)
+    assert low <= pipe.smoother.ground_height_m(prior_frame=True)
+    # Past the free images a far-off estimate moves the ground by at most the step per image.
+    config = PipelineConfig(ground_height_free_images=0, ground_height_max_step_m=0.05)
+    bounded = Pipeline(config)
+    frames = [survey.frame(i).as_frame() for i in range(3)]
+    start = frames[0].prior.pose.position_enu_m[2] - config.flight_height_m
+    for frame in frames:
+        bounded.process(frame)
+    assert abs(bounded.ground_height_m - start) <= 0.05 * len(frames) + 1e-9
+    with pytest.raises(ConfigError):
+        PipelineConfig(ground_height_percentile=120.0)
 
 
 def test_pipeline_config_flattens_to_parameter_names_and_back():
