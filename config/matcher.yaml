@@ -97,6 +97,14 @@ matcher_node:
     frontend.matching.offset_tolerance_m: 0.4
     # frontend.matching.offset_predictions (bool; see PipelineConfig)
     frontend.matching.offset_predictions: true
+    # frontend.matching.plane_sweep_heights_m (list of float; see PipelineConfig)
+    frontend.matching.plane_sweep_heights_m: []
+    # frontend.matching.plane_sweep_pairs (int; see PipelineConfig)
+    frontend.matching.plane_sweep_pairs: 6
+    # frontend.matching.plane_sweep_margin (float; see PipelineConfig)
+    frontend.matching.plane_sweep_margin: 0.02
+    # coarse search radius of the sweep (cost ~ radius^2)
+    frontend.matching.plane_sweep_radius_px: 32.0
     # paper's delta_1: longer/shorter - 1 above this -> rejected
     frontend.criteria.length_ratio_max: 0.1
     # paper's delta_2: ||k1| - |k2|| above this -> rejected
@@ -195,6 +203,12 @@ matcher_node:
     flight_height_m: 40.0
     # weight of each image's tie-point height estimate
     ground_height_update_weight: 0.3
+    # ground_height_percentile (float; see PipelineConfig)
+    ground_height_percentile: 20.0
+    # ground_height_free_images (int; see PipelineConfig)
+    ground_height_free_images: 5
+    # ground_height_max_step_m (float; see PipelineConfig)
+    ground_height_max_step_m: 0.1
     # predict_from_refined_poses (bool; see PipelineConfig)
     predict_from_refined_poses: false
     # both bracketing fixes within this of the image (5-10 Hz GNSS)

@@ -235,6 +235,19 @@ class MatchConfig:
     # Predict the later pairs from poses corrected by the offsets (True) or from the raw priors
     # (False: offsets only judge the pairs).
     offset_predictions: bool = True
+    # Local surface height (plane sweep): rooftop arrays stand metres above the ground, where a
+    # plane prediction at the mean ground height is off by a whole module along the flight line
+    # (a perfect alias). The coarse alignment of the image's nearest-in-time pairs is scored at
+    # the ground plane and at these heights above it (m); the best, if it beats the ground by
+    # ``plane_sweep_margin`` (correlation units), is the plane of the image's line matching.
+    # Off by default (empty: ground plane only). Measured with (2.5, 5, 7.5, 10): on a 1000-image
+    # dense survey with rooftop arrays the pairs touching roofs went from 63 % to 91 % correct,
+    # but the rotated utility survey fell from 99.85 % to 92 % and the front end took ~80 % more
+    # time (frontend only, seed 0; README, Limits).
+    plane_sweep_heights_m: tuple[float, ...] = ()
+    plane_sweep_pairs: int = 6
+    plane_sweep_margin: float = 0.02
+    plane_sweep_radius_px: float = 32.0  # coarse search radius of the sweep (cost ~ radius^2)
 
     def __post_init__(self) -> None:
         check_range(self, 'search_radius_min_px', 0.0)
@@ -259,6 +272,14 @@ class MatchConfig:
         check_range(self, 'relative_attitude_sigma_deg', 0.0, 30.0, low_open=True)
         check_range(self, 'refined_point_gate_px', 0.5, 100.0)
         check_range(self, 'offset_tolerance_m', 0.0, 100.0, low_open=True)
+        if not all(isinstance(h, (int, float)) and not isinstance(h, bool) and
+                   -50.0 <= h <= 200.0 for h in self.plane_sweep_heights_m):
+            msg = ('MatchConfig.plane_sweep_heights_m must be heights within -50..200 m, got '
+                   f'{self.plane_sweep_heights_m!r}')
+            raise ConfigError(msg)
+        check_range(self, 'plane_sweep_pairs', 1, 20)
+        check_range(self, 'plane_sweep_margin', 0.0, 1.0)
+        check_range(self, 'plane_sweep_radius_px', 1.0, 500.0)
         for name in ('chain_offsets', 'offset_predictions'):
             if not isinstance(getattr(self, name), bool):
                 msg = f'MatchConfig.{name} must be true or false, got {getattr(self, name)!r}'

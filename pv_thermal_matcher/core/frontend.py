@@ -33,6 +33,7 @@ from .lines import LineFeatures, detect_lines
 from .matching import (
     PairMatches,
     align_image,
+    alignment_score,
     match_pair,
     match_points,
     predicted_mapping,
@@ -209,6 +210,7 @@ class Frontend:
             # Nearest in time first: the best predicted pairs fix the offset the later ones
             # (the adjacent strip, minutes apart) are predicted with.
             choices = sorted(choices, key=lambda c: (abs(c.stamp_ns - new.stamp_ns), c.stamp_ns))
+        surface_m = self._surface_height(new, choices, pose_b, refined, ground_height_m, stats)
         offset_b = self._start_offset() if chain else None
         measured: list[tuple[int, int, np.ndarray]] = []  # (pair index, family, offset of b)
         pair_ties: list[tuple[_Stored, _Ties, NeighbourStats]] = []
@@ -227,15 +229,16 @@ class Frontend:
                 used_a = offset_a.en_m if same else np.zeros(2)
                 used_b = offset_b.en_m if same else np.zeros(2)
                 pose_a, pose_bc = corrected_pose(pose_a, used_a), corrected_pose(pose_b, used_b)
-                ties = self._pair(old, new, pose_a, pose_bc, ground_height_m, stats, nstats)
-                delta = self._measured_shift(ties, nstats, pose_a, pose_bc, old, new,
-                                             ground_height_m)
+                ties = self._pair(old, new, pose_a, pose_bc, ground_height_m, surface_m, stats,
+                                  nstats)
+                delta = self._measured_shift(ties, nstats, pose_a, pose_bc, old, new, surface_m)
                 if delta is not None and offset_a is not None and offset_a.measured:
                     cand = offset_a.en_m + delta + used_b - used_a
                     measured.append((len(pair_ties), offset_a.family, cand))
                     offset_b = self._updated_offset(offset_b, measured)
             else:
-                ties = self._pair(old, new, pose_a, pose_b, ground_height_m, stats, nstats)
+                ties = self._pair(old, new, pose_a, pose_b, ground_height_m, surface_m, stats,
+                                  nstats)
             pair_ties.append((old, ties, nstats))
         if chain:
             t0 = self._clock()
@@ -256,6 +259,45 @@ class Frontend:
             self.forget(next(iter(self._window)))
         return observations
 
+    def _surface_height(self, new: _Stored, choices: list, pose_b: CameraPose,
+                        refined: Mapping[int, CameraPose], ground_height_m: float,
+                        stats: FrameStats) -> float:
+        """The local ground (ENU up, m) of the new image's line plane: the mean ground unless
+        the coarse alignment of its nearest-in-time pairs is clearly better with the plane
+        higher (rooftop arrays; see ``MatchConfig.plane_sweep_heights_m``)."""
+        mc = self._config.matching
+        if self._config.mode == 'sift_baseline' or not mc.plane_sweep_heights_m or not choices:
+            return ground_height_m
+        t0 = self._clock()
+        near = sorted(choices, key=lambda c: abs(c.stamp_ns - new.stamp_ns))
+        near = [self._window[c.stamp_ns] for c in near[:mc.plane_sweep_pairs]]
+
+        def score(above_m: float) -> float:
+            total = 0.0
+            for old in near:
+                pose_a = self._pose_of(old, refined)
+                plane = ground_height_m + above_m + mc.feature_height_m
+                h = predicted_mapping(pose_a, pose_b, old.intrinsics, new.intrinsics, plane)
+                if h is None:
+                    return float('-inf')
+                sigma = prior_sigma_px(pose_a, pose_b, new.intrinsics, plane,
+                                       mc.relative_position_sigma_m,
+                                       mc.relative_attitude_sigma_deg)
+                total += alignment_score(old.small, new.small, h, sigma, mc,
+                                         mc.plane_sweep_radius_px)
+            return total / len(near)
+
+        ground = score(0.0)
+        best_above, best = 0.0, ground
+        for above in mc.plane_sweep_heights_m:
+            value = score(float(above))
+            if value > best:
+                best_above, best = float(above), value
+        stats.time_matching_ms += self._ms(t0)
+        if not best >= ground + mc.plane_sweep_margin:
+            return ground_height_m
+        return ground_height_m + best_above
+
     # -- footprint offsets (core.offsets) ----------------------------------------------------
 
     def _start_offset(self) -> Offset:
@@ -268,13 +310,13 @@ class Frontend:
 
     def _measured_shift(self, ties: _Ties, nstats: NeighbourStats, pose_a: CameraPose,
                         pose_b: CameraPose, old: _Stored, new: _Stored,
-                        ground_height_m: float) -> np.ndarray | None:
+                        surface_m: float) -> np.ndarray | None:
         """The ground correction an accepted pair measured, or None (not matched, too few ties)."""
         mc = self._config.matching
         if not nstats.matched or ties.h_ab is None or \
                 len(ties.keys_b) < mc.min_line_ties_for_points:
             return None
-        plane = ground_height_m + mc.feature_height_m
+        plane = surface_m + mc.feature_height_m
         h_pred = predicted_mapping(pose_a, pose_b, old.intrinsics, new.intrinsics, plane)
         if h_pred is None:
             return None
@@ -318,8 +360,11 @@ class Frontend:
         self._offsets.set(stamp_ns, offset_b)
 
     def _pair(self, old: _Stored, new: _Stored, pose_a: CameraPose, pose_b: CameraPose,
-              ground_height_m: float, stats: FrameStats, nstats: NeighbourStats) -> _Ties:
-        """Match, apply the criteria and cut endpoints for one pair."""
+              ground_height_m: float, surface_m: float, stats: FrameStats,
+              nstats: NeighbourStats) -> _Ties:
+        """Match, apply the criteria and cut endpoints for one pair. ``surface_m``: the local
+        ground of the line plane (the mean ground, or higher over a rooftop array); points
+        are cut at the mean ground."""
         cfg, cc = self._config, self._config.criteria
         t0 = self._clock()
         mc = cfg.matching
@@ -331,7 +376,7 @@ class Frontend:
         margin_min = mc.turn_align_margin_min if new.turn else mc.align_margin_min
         m = match_pair(old.points, old.lines, old.small, new.points, new.lines, new.small,
                        pose_a=pose_a, pose_b=pose_b, intrinsics_a=old.intrinsics,
-                       intrinsics_b=new.intrinsics, ground_height_m=ground_height_m,
+                       intrinsics_b=new.intrinsics, ground_height_m=surface_m,
                        sigma_px=sigma, config=cfg.matching, margin_min=margin_min)
         stats.time_matching_ms += self._ms(t0)
         t0 = self._clock()
@@ -343,14 +388,14 @@ class Frontend:
         li, end, uva_l, uvb_l = crit.endpoint_ties(
             old.lines, new.lines, lp, m.h_ab, old.intrinsics, new.intrinsics,
             mc.endpoint_tolerance_px, mc.border_margin_px)
-        line_height = ground_height_m + mc.feature_height_m
+        line_height = surface_m + mc.feature_height_m
         keep_l = np.ones(len(li), bool)
         pose_ref = None
         if cc.use_reprojection and len(li):
             keep_l, pose_ref = crit.reprojection_ok(
                 pose_a, pose_b, old.intrinsics, new.intrinsics, uva_l, uvb_l,
                 np.full(len(li), line_height), refine=cc.refine_pose,
-                **self._band(ground_height_m))
+                **self._band(ground_height_m, surface_m=surface_m))
             stats.rejected_reprojection += int((~keep_l).sum())
         h_points = m.h_ab_points
         if pose_ref is not None and keep_l.sum() >= mc.min_line_ties_for_points:
@@ -483,11 +528,16 @@ class Frontend:
             nstats.accepted_line_matches = nstats.accepted_point_matches = 0
         return [pair_ties[p] for p in sorted(alive)]
 
-    def _band(self, ground_height_m: float, error_max_px: float | None = None) -> dict:
+    def _band(self, ground_height_m: float, error_max_px: float | None = None, *,
+              surface_m: float | None = None) -> dict:
+        """The reprojection criterion's arguments; the height band spans from below the mean
+        ground to above the local surface (``surface_m``, a rooftop) when one is given."""
         cc = self._config.criteria
         error = cc.reprojection_error_max_px if error_max_px is None else error_max_px
+        raised = 0.0 if surface_m is None else max(0.0, surface_m - ground_height_m)
         return {'error_max_px': error, 'ground_height_m': ground_height_m,
-                'below_m': cc.height_below_ground_max_m, 'above_m': cc.height_above_ground_max_m}
+                'below_m': cc.height_below_ground_max_m,
+                'above_m': cc.height_above_ground_max_m + raised}
 
     def _point_criteria(self, old: _Stored, new: _Stored, pairs: np.ndarray, h_ab: np.ndarray,
                         stats: FrameStats) -> np.ndarray:

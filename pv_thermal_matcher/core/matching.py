@@ -34,6 +34,8 @@ from .lines import LineFeatures
 from .points import PointFeatures
 
 _POPCOUNT = np.array([bin(i).count('1') for i in range(256)], dtype=np.uint16)
+#: Weight of the Gaussian prior on the coarse shift, in correlation units per sigma squared.
+PRIOR_WEIGHT = 0.02
 
 
 @dataclass(frozen=True)
@@ -234,7 +236,7 @@ def coarse_shift(small_a: np.ndarray, small_b: np.ndarray, h_ab: np.ndarray, rad
         return np.zeros(2), float('nan'), float('inf')
     dy, dx = np.mgrid[0:res.shape[0], 0:res.shape[1]]
     d2 = ((dx - r) ** 2 + (dy - r) ** 2) / max(1e-6, (sigma_px * scale) ** 2)
-    score = res - 0.02 * d2
+    score = res - PRIOR_WEIGHT * d2
     iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
     sub = np.zeros(2)
     # Parabolic sub-pixel peak on the correlation itself.
@@ -251,6 +253,23 @@ def coarse_shift(small_a: np.ndarray, small_b: np.ndarray, h_ab: np.ndarray, rad
     far = (dx - ix) ** 2 + (dy - iy) ** 2 > (excl_px * scale) ** 2
     margin = float(score[iy, ix] - score[far].max()) if far.any() else float('inf')
     return shift_small / scale, float(res[iy, ix]), margin
+
+
+def search_radius_px(sigma_px: float, config: MatchConfig) -> float:
+    """Coarse search radius: 3 sigma of the predicted displacement, clipped to the config."""
+    return min(config.search_radius_max_px, max(config.search_radius_min_px, 3.0 * sigma_px))
+
+
+def alignment_score(small_a: np.ndarray, small_b: np.ndarray, h_ab: np.ndarray,
+                    sigma_px: float, config: MatchConfig, radius_px: float) -> float:
+    """How well the best coarse shift within ``radius_px`` of ``h_ab`` aligns the two images:
+    its correlation minus the prior's penalty on the shift (-inf when the overlap has no
+    texture). Used to compare predictions made at different plane heights."""
+    shift, corr, _ = coarse_shift(small_a, small_b, h_ab, radius_px, sigma_px,
+                                  config.align_scale, excl_px=2.0 * config.gate_radius_px)
+    if not math.isfinite(corr):
+        return float('-inf')
+    return corr - PRIOR_WEIGHT * float(shift @ shift) / max(1e-6, sigma_px ** 2)
 
 
 def _rotated(h_ab: np.ndarray, angle_rad: float, centre_px: np.ndarray) -> np.ndarray:
@@ -383,7 +402,7 @@ def match_pair(a_points: PointFeatures, a_lines: LineFeatures, a_small: np.ndarr
                            ground_height_m + config.feature_height_m)
     if h0 is None:
         return PairMatches.empty()
-    radius = min(config.search_radius_max_px, max(config.search_radius_min_px, 3.0 * sigma_px))
+    radius = search_radius_px(sigma_px, config)
     # The attitude error also rotates the images against each other (a degree is 5-8 px at
     # the corners); config.align_rotations_deg lists the rotations about b's centre to try,
     # the best-correlated one is kept.

@@ -95,8 +95,16 @@ class MatcherNode(Node):
             # config's own validation, which names the field and what is allowed.
             descriptor = ParameterDescriptor(description=spec.description, dynamic_typing=True)
             default: Any = spec.default
+            if spec.array_of and not default:
+                # An empty array has no type of its own: declare it typed (not dynamic); unset
+                # it reads as None, which is the empty default.
+                descriptor = ParameterDescriptor(description=spec.description)
+                value = self.declare_parameter(spec.name, _ARRAY_TYPES[spec.array_of],
+                                               descriptor).value
+                values[spec.name] = [] if value is None else list(value)
+                continue
             if spec.array_of:
-                default = list(default) if default else _ARRAY_TYPES[spec.array_of]
+                default = list(default)
             values[spec.name] = self.declare_parameter(spec.name, default, descriptor).value
         try:
             return settings_from_values(values)
