@@ -470,6 +470,11 @@ class SmootherConfig:
     # (per-axis RMS after the median offset): 998 images in strips of ~100, window by window,
     # drifted to 2-4 m and LM from there stopped at 1-2 m; from the priors it reached 0.04 m.
     refine_restart_gnss_rms_m: float = 1.0
+    # ... and starts from the priors right away when the incremental solution strayed more than
+    # this before the refinement: 3758 images (20 strips of 186) drifted to 5-9 m; refined from
+    # there they ended at 0.54/0.49/0.15 m (within the restart limit), from the priors at
+    # 0.07/0.08/0.05 m. (A 300-image survey that strayed 1.5 m refined best from its solution.)
+    refine_from_priors_above_m: float = 3.0
     min_aligned_observations: int = 6  # tie observations for an image to count as aligned
     post_adjustment_min_px: float = 1.5  # never reject residuals below this (pixel noise)
     post_adjustment_max_rounds: int = 8  # iterations of the 3 x RMSE rejection (paper 2.2.3)
@@ -483,7 +488,7 @@ class SmootherConfig:
                      'max_triangulation_error_px', 'bootstrap_triangulation_error_px',
                      'resection_ransac_px', 'resection_max_offset_m',
                      'resection_max_rotation_deg', 'post_adjustment_min_px',
-                     'refine_restart_gnss_rms_m'):
+                     'refine_restart_gnss_rms_m', 'refine_from_priors_above_m'):
             check_range(self, name, 0.0, low_open=True)
         check_range(self, 'gnss_sigma_scale', 0.1, 100.0)
         check_range(self, 'attitude_sigma_scale', 0.1, 1000.0)

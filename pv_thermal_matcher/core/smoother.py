@@ -483,11 +483,18 @@ class Smoother:
         and LM from a bent block stops in a bent block. When the solution strays from the GNSS
         track by more than ``refine_restart_gnss_rms_m`` (after removing the common offset)
         after the refinement, it restarts from the priors (:meth:`batch_adjust`) and
-        ``restarted`` is set. (Before it is no test: a 300-image survey strayed 1.5 m window by
-        window, refined to 0.06/0.08/0.03 m from there but only to 0.65 m in Z from the
-        priors.)"""
+        ``restarted`` is set; it starts from the priors at once when the incremental solution
+        strayed more than ``refine_from_priors_above_m``. (Before the refinement the restart
+        limit is no test: a 300-image survey strayed 1.5 m window by window, refined to
+        0.06/0.08/0.03 m from there but only to 0.65 m in Z from the priors.)"""
         t0 = time.perf_counter()
         limit = self.config.refine_restart_gnss_rms_m
+        if self.gnss_deviation_rms_m() > self.config.refine_from_priors_above_m:
+            # Bent by metres: the priors are the better start (see the config).
+            up = self.batch_adjust()
+            up.restarted = True
+            up.time_ms = (time.perf_counter() - t0) * 1e3
+            return up
         up = SmootherUpdate()
         # The window rejections were made against partial solutions: judge every observation
         # again against the global one (the Cauchy kernel carries the start).

@@ -1,8 +1,10 @@
 """Incremental aerial triangulation on synthetic tie points from known geometry (seeded)."""
 
+import math
 import sys
 from pathlib import Path
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -156,3 +158,21 @@ def test_global_refinement_matches_batch_lm_on_the_same_tie_points(run, survey):
     sm.batch_adjust()
     batch, _ = _errors(survey, sm)
     assert np.all(np.abs(refined - batch) < 0.02), (refined, batch)
+
+
+def test_a_solution_bent_by_metres_is_refined_from_the_priors(survey):
+    """A window-by-window solution that strayed metres from the GNSS track is a worse start than
+    the priors: refine() starts from them and still recovers the block geometry."""
+    sm = Smoother(CONFIG)
+    _run(survey, sm)
+    # Bend the incremental solution: a 12 m bow along the survey, as long strips drift.
+    n = len(sm._cams)
+    for i, cam in enumerate(sm._cams):
+        bow = 12.0 * math.sin(math.pi * i / max(1, n - 1))
+        t = cam.pose.translation() + np.array([bow, 0.0, 0.5 * bow])
+        cam.pose = gtsam.Pose3(cam.pose.rotation(), t)
+    assert sm.gnss_deviation_rms_m() > CONFIG.refine_from_priors_above_m
+    up = sm.refine()
+    assert up.restarted
+    pos, _ = _errors(survey, sm)
+    assert np.all(pos < 0.15), pos
