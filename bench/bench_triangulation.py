@@ -68,6 +68,12 @@ def _score(est, truth_poses) -> dict:
             'rot_p95_deg': round(float(np.percentile(rot, 95)), 4)}
 
 
+def _rss_mb() -> float:
+    """Current resident set size of this process (MB, Linux /proc)."""
+    with open('/proc/self/statm') as f:
+        return int(f.read().split()[1]) * resource.getpagesize() / 1e6
+
+
 def run_one(images: int, ties: str, seed: int, outliers: float, points: int,
             smoother: dict) -> dict:
     from pv_thermal_matcher.core.config import SmootherConfig
@@ -85,6 +91,8 @@ def run_one(images: int, ties: str, seed: int, outliers: float, points: int,
                                pixel_sigma_px=0.5, seed=seed)
         out['obs_per_image'] = round(data.total_observations / len(survey), 1)
         out['outlier_fraction'] = round(data.outlier_observations / data.total_observations, 3)
+        # The bench's own share of the peak: the survey and its synthetic ties, held throughout.
+        out['rss_mb_bench_data'] = round(_rss_mb(), 0)
         sm = Smoother(SmootherConfig(**{'pixel_sigma_px': 0.5, **smoother}))
         t_start = time.perf_counter()
         for im in data.images:
@@ -160,8 +168,11 @@ def _table(results: list[dict]) -> str:
                         f"{s.get('aligned', '')} | {'/'.join(f'{v:.3f}' for v in s['sim_rmse_m'])}"
                         f" | {'/'.join(f'{v:.2f}' for v in s['abs_rmse_m'])} | "
                         f"{s['rot_med_deg']:.3f}/{s['rot_p95_deg']:.3f} | {timing} |")
+        data = r.get('rss_mb_bench_data')
+        data_text = f", of which {data:.0f} MB the bench's survey and ties" if data else ''
         rows.append(f"| {r['images']} | | | peak RSS {r['peak_rss_mb']:.0f} MB "
-                    f"({r['peak_rss_mb_before_batch']:.0f} before batch) | | observations "
+                    f"({r['peak_rss_mb_before_batch']:.0f} before batch{data_text}) | | "
+                    f"observations "
                     f"total/used {r['observations_total_used']} | | | |")
     return '\n'.join(rows)
 
