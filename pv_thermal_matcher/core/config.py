@@ -34,6 +34,28 @@ def check_range(obj: Any, name: str, low: float | None = None, high: float | Non
         raise ConfigError(msg)
 
 
+def check_bool(obj: Any, *names: str) -> None:
+    """Raise ConfigError unless each ``obj.name`` is True or False."""
+    for name in names:
+        value = getattr(obj, name)
+        if not isinstance(value, bool):
+            msg = f'{type(obj).__name__}.{name} must be true or false, got {value!r}'
+            raise ConfigError(msg)
+
+
+def check_numbers(obj: Any, name: str, low: float, high: float, *, nonempty: bool) -> None:
+    """Raise ConfigError unless ``obj.name`` is a tuple of numbers within [low, high] (and not
+    empty when ``nonempty``)."""
+    value = getattr(obj, name)
+    if (nonempty and not value) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and low <= v <= high
+            for v in value):
+        what = 'a non-empty tuple' if nonempty else 'a tuple'
+        msg = f'{type(obj).__name__}.{name} must be {what} of numbers within {low}..{high}, ' \
+              f'got {value!r}'
+        raise ConfigError(msg)
+
+
 def check_choice(obj: Any, name: str, choices: tuple[str, ...]) -> None:
     """Raise ConfigError unless ``obj.name`` is one of ``choices``."""
     value = getattr(obj, name)
@@ -255,11 +277,7 @@ class MatchConfig:
         check_range(self, 'align_scale', 0.1, 1.0)
         check_range(self, 'align_margin_min', 0.0, 1.0)
         check_range(self, 'turn_align_margin_min', 0.0, 1.0)
-        if not self.align_rotations_deg or not all(
-                isinstance(a, (int, float)) and abs(a) <= 30.0 for a in self.align_rotations_deg):
-            msg = ('MatchConfig.align_rotations_deg must be a non-empty tuple of angles within '
-                   f'+-30 deg, got {self.align_rotations_deg!r}')
-            raise ConfigError(msg)
+        check_numbers(self, 'align_rotations_deg', -30.0, 30.0, nonempty=True)
         check_range(self, 'gate_radius_px', 0.5, 200.0)
         check_range(self, 'line_angle_gate_deg', 0.1, 90.0)
         check_range(self, 'point_ratio', 0.0, 1.0, low_open=True)
@@ -272,18 +290,11 @@ class MatchConfig:
         check_range(self, 'relative_attitude_sigma_deg', 0.0, 30.0, low_open=True)
         check_range(self, 'refined_point_gate_px', 0.5, 100.0)
         check_range(self, 'offset_tolerance_m', 0.0, 100.0, low_open=True)
-        if not all(isinstance(h, (int, float)) and not isinstance(h, bool) and
-                   -50.0 <= h <= 200.0 for h in self.plane_sweep_heights_m):
-            msg = ('MatchConfig.plane_sweep_heights_m must be heights within -50..200 m, got '
-                   f'{self.plane_sweep_heights_m!r}')
-            raise ConfigError(msg)
+        check_numbers(self, 'plane_sweep_heights_m', -50.0, 200.0, nonempty=False)
         check_range(self, 'plane_sweep_pairs', 1, 20)
         check_range(self, 'plane_sweep_margin', 0.0, 1.0)
         check_range(self, 'plane_sweep_radius_px', 1.0, 500.0)
-        for name in ('chain_offsets', 'offset_predictions'):
-            if not isinstance(getattr(self, name), bool):
-                msg = f'MatchConfig.{name} must be true or false, got {getattr(self, name)!r}'
-                raise ConfigError(msg)
+        check_bool(self, 'chain_offsets', 'offset_predictions')
         check_range(self, 'min_line_ties_for_points', 6, 100000)
         check_range(self, 'pair_conflicts_min', 1, 100000)
 
@@ -407,10 +418,7 @@ class SyncConfig:
         check_range(self, 'pixel_pitch_um', 0.0, 1000.0, low_open=True)
         check_range(self, 'width_px', 1, 16384)
         check_range(self, 'height_px', 1, 16384)
-        for name in ('use_fix_covariance', 'require_camera_info'):
-            if not isinstance(getattr(self, name), bool):
-                msg = f'SyncConfig.{name} must be true or false, got {getattr(self, name)!r}'
-                raise ConfigError(msg)
+        check_bool(self, 'use_fix_covariance', 'require_camera_info')
         if not isinstance(self.max_pending_images, int) or not isinstance(self.width_px, int) \
                 or not isinstance(self.height_px, int):
             msg = 'SyncConfig.max_pending_images, width_px and height_px must be integers'
@@ -509,9 +517,4 @@ class SmootherConfig:
         check_range(self, 'refine_max_observations', 0, 10**9)
         check_range(self, 'min_aligned_observations', 1, 10000)
         check_range(self, 'post_adjustment_max_rounds', 0, 100)
-        if not isinstance(self.gnss_increments_in_refinement, bool):
-            msg = 'SmootherConfig.gnss_increments_in_refinement must be a bool'
-            raise ConfigError(msg)
-        if not isinstance(self.global_refinement, bool):
-            msg = f'SmootherConfig.global_refinement must be a bool, got {self.global_refinement}'
-            raise ConfigError(msg)
+        check_bool(self, 'gnss_increments_in_refinement', 'global_refinement')

@@ -80,10 +80,15 @@ class _Ties:
     uv_a: np.ndarray
     uv_b: np.ndarray
     kinds: list
-    h_ab: np.ndarray | None = None  # the pair's refined mapping (None: no alignment)
+    h_ab: np.ndarray | None = None  # the pair's refined mapping (None: SIFT baseline)
 
     def drop(self) -> _Ties:
         return _Ties([], [], self.uv_a[:0], self.uv_b[:0], [], self.h_ab)
+
+
+def _nearest_in_time(choices: list, stamp_ns: int) -> list:
+    """Neighbour choices ordered by time from the new image (the best predicted first)."""
+    return sorted(choices, key=lambda c: (abs(c.stamp_ns - stamp_ns), c.stamp_ns))
 
 
 class Frontend:
@@ -209,7 +214,7 @@ class Frontend:
         if chain:
             # Nearest in time first: the best predicted pairs fix the offset the later ones
             # (the adjacent strip, minutes apart) are predicted with.
-            choices = sorted(choices, key=lambda c: (abs(c.stamp_ns - new.stamp_ns), c.stamp_ns))
+            choices = _nearest_in_time(choices, new.stamp_ns)
         surface_m = self._surface_height(new, choices, pose_b, refined, ground_height_m, stats)
         offset_b = self._start_offset() if chain else None
         measured: list[tuple[int, int, np.ndarray]] = []  # (pair index, family, offset of b)
@@ -269,8 +274,8 @@ class Frontend:
         if self._config.mode == 'sift_baseline' or not mc.plane_sweep_heights_m or not choices:
             return ground_height_m
         t0 = self._clock()
-        near = sorted(choices, key=lambda c: abs(c.stamp_ns - new.stamp_ns))
-        near = [self._window[c.stamp_ns] for c in near[:mc.plane_sweep_pairs]]
+        near = [self._window[c.stamp_ns]
+                for c in _nearest_in_time(choices, new.stamp_ns)[:mc.plane_sweep_pairs]]
 
         def score(above_m: float) -> float:
             total = 0.0
@@ -434,7 +439,7 @@ class Frontend:
         nstats.accepted_point_matches = int(keep[len(li):].sum())
         stats.time_criteria_ms += self._ms(t0)
         return _Ties([keys_a[i] for i in idx], [keys_b[i] for i in idx], uv_a[idx], uv_b[idx],
-                     [kinds[i] for i in idx], None if m.align_margin < margin_min else m.h_ab)
+                     [kinds[i] for i in idx], m.h_ab)
 
     def _line_criteria(self, old: _Stored, new: _Stored, m: PairMatches,
                        stats: FrameStats) -> np.ndarray:
