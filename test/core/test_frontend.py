@@ -107,3 +107,38 @@ def test_striped_all_pv_and_no_pv_images_do_not_raise(survey):
         assert out.stats.error == ''
     # A frame whose prior looks at the horizon has no footprint, hence no neighbours.
     assert out.stats.time_total_ms >= 0.0
+
+
+def test_plane_sweep_matches_a_rooftop_array_the_ground_plane_aliases():
+    """Images 3-9 of this survey look at a rooftop array 6.5 m up: predicted at the ground the
+    alignment lands a module off (most pairs wrong); the sweep finds the raised plane."""
+    import dataclasses
+
+    sv = simulate(SurveyConfig(layout='dense', seed=0,
+                               flight=FlightConfig(strips=6, images_per_strip=165)))
+    frames = [sv.frame(i).as_frame() for i in range(3, 10)]
+    ground = float(sv.prior(0).pose.position_enu_m[2] - 40.0)  # the pipeline's start
+    precision = {}
+    for heights in ((), (2.5, 5.0, 7.5, 10.0)):
+        base = FrontendConfig()
+        config = dataclasses.replace(base, matching=dataclasses.replace(
+            base.matching, plane_sweep_heights_m=heights))
+        frontend = Frontend(config)
+        obs = [o for f in frames for o in frontend.process(f, ground_height_m=ground).observations]
+        metrics = tie_point_metrics(sv.truth, [TieRow(o.track_id, o.stamp_ns, o.u_px, o.v_px)
+                                               for o in obs])
+        assert metrics['pairs_on_elevated_structures'] > 0.5 * metrics['pairs']
+        precision[heights] = metrics['pair_precision']
+    assert precision[(2.5, 5.0, 7.5, 10.0)] > 0.98
+    assert precision[()] < 0.5
+
+
+@pytest.mark.parametrize('field, value', [('plane_sweep_heights_m', ('high',)),
+                                          ('plane_sweep_heights_m', (500.0,)),
+                                          ('align_rotations_deg', ()),
+                                          ('chain_offsets', 1),
+                                          ('offset_predictions', 'yes')])
+def test_matching_config_names_a_bad_sweep_or_offset_field(field, value):
+    from pv_thermal_matcher.core.config import ConfigError, MatchConfig
+    with pytest.raises(ConfigError, match=f'MatchConfig.{field}'):
+        MatchConfig(**{field: value})
