@@ -43,8 +43,12 @@ matcher_node:
     frontend.points.scale: 1.0
     # frontend.points.max_size_px (float; see PipelineConfig)
     frontend.points.max_size_px: 0.0
-    # images kept for matching (bounds memory); older are forgotten
+    # images kept for matching at least; older ones may be forgotten
     frontend.neighbours.window_images: 120
+    # earlier strips whose images stay in the window
+    frontend.neighbours.window_strips: 1
+    # images kept at most (the memory bound)
+    frontend.neighbours.window_images_max: 600
     # frontend.neighbours.max_neighbours (int; see PipelineConfig)
     frontend.neighbours.max_neighbours: 6
     # reserve this many slots for images of other strips

@@ -192,7 +192,14 @@ class PointConfig:
 class NeighbourConfig:
     """Sliding window of neighbour images chosen by predicted footprint overlap (paper 2.3.1)."""
 
-    window_images: int = 120  # images kept for matching (bounds memory); older are forgotten
+    window_images: int = 120  # images kept for matching at least; older ones may be forgotten
+    # ... but the images of the previous ``window_strips`` strips stay, up to
+    # ``window_images_max`` (the memory bound): the adjacent strip's image beside a new one was
+    # taken up to two strip lengths ago. With a plain window of 120 the middle 45 % of every
+    # 165-image strip had no cross-strip tie, each strip hung from its turns and the block
+    # rolled (1000 images: 0.35 deg median rotation error, cameras 0.23/0.40/0.42 m).
+    window_strips: int = 1  # earlier strips whose images stay in the window
+    window_images_max: int = 600  # images kept at most (the memory bound)
     max_neighbours: int = 6
     min_cross_strip: int = 2  # reserve this many slots for images of other strips
     strip_yaw_change_deg: float = 60.0  # heading change that starts a new strip
@@ -203,6 +210,8 @@ class NeighbourConfig:
 
     def __post_init__(self) -> None:
         check_range(self, 'window_images', 1, 100000)
+        check_range(self, 'window_strips', 0, 1000)
+        check_range(self, 'window_images_max', self.window_images, 100000)
         check_range(self, 'max_neighbours', 1, 1000)
         check_range(self, 'min_cross_strip', 0, 1000)
         check_range(self, 'strip_yaw_change_deg', 0.0, 180.0, low_open=True)

@@ -260,9 +260,19 @@ class Frontend:
                 observations.extend(self._tracks.link(old.stamp_ns, ka, tuple(ua), new.stamp_ns,
                                                       kb, tuple(ub), kind))
         self._window[new.stamp_ns] = new
-        while len(self._window) > cfg.neighbours.window_images:
-            self.forget(next(iter(self._window)))
+        self._evict()
         return observations
+
+    def _evict(self) -> None:
+        """Forget the oldest images beyond ``window_images``, except those of the previous
+        ``window_strips`` strips (the next strip is tied to them), up to ``window_images_max``."""
+        nc = self._config.neighbours
+        while len(self._window) > nc.window_images:
+            oldest = self._window[next(iter(self._window))]
+            if self._strips.strips_flown_since(oldest.strip_id) <= nc.window_strips and \
+                    len(self._window) <= nc.window_images_max:
+                break
+            self.forget(oldest.stamp_ns)
 
     def _surface_height(self, new: _Stored, choices: list, pose_b: CameraPose,
                         refined: Mapping[int, CameraPose], ground_height_m: float,

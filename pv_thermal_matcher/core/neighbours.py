@@ -47,6 +47,7 @@ class StripTracker:
         self._strip_id = 0
         self._strip_yaw: float | None = None
         self._last_yaw: float | None = None
+        self._straight: dict[int, int] = {}  # strip id -> images flown straight in it
 
     def update(self, yaw_deg: float) -> tuple[int, bool]:
         """Feed the next image's heading; returns (strip id, is a strip-end turn image)."""
@@ -61,7 +62,16 @@ class StripTracker:
         elif not turn:
             self._strip_yaw = yaw_deg  # straight flight: follow slow heading drift
         self._last_yaw = yaw_deg
+        if not turn:
+            self._straight[self._strip_id] = self._straight.get(self._strip_id, 0) + 1
         return self._strip_id, turn
+
+    def strips_flown_since(self, strip_id: int, *, min_images: int = 3) -> int:
+        """Strips from ``strip_id`` up to the current one (excluded) with at least
+        ``min_images`` straight images: a turn's heading steps can open ids of a turn image
+        or two, which are no strips."""
+        return sum(1 for sid, n in self._straight.items()
+                   if strip_id <= sid < self._strip_id and n >= min_images)
 
 
 @dataclass(frozen=True)

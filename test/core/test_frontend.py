@@ -73,6 +73,26 @@ def test_forget_drops_an_image_from_the_window(survey):
     assert out.observations == () and out.stats.neighbours == []
 
 
+@pytest.fixture(scope='module')
+def two_strips():
+    sv = simulate(SurveyConfig(layout='dense', seed=5,
+                               flight=FlightConfig(strips=2, images_per_strip=3, turn_images=0)))
+    return sv, [f.as_frame() for f in sv.frames()]
+
+
+@pytest.mark.parametrize(('strips', 'most', 'kept'), [
+    (1, 6, slice(0, 6)),  # the previous strip stays beyond window_images, up to the cap
+    (1, 4, slice(2, 6)),  # the cap wins
+    (0, 6, slice(3, 6)),  # only the current strip stays
+])
+def test_window_keeps_the_previous_strip_up_to_its_cap(two_strips, strips, most, kept):
+    sv, frames = two_strips
+    fe = Frontend(FrontendConfig(neighbours=NeighbourConfig(
+        window_images=1, window_strips=strips, window_images_max=most)))
+    _run(fe, sv, frames)
+    assert fe.window_stamps == tuple(f.stamp_ns for f in frames[kept])
+
+
 def _like(frame: Frame, image: np.ndarray, encoding: str, stamp_ns: int) -> Frame:
     return Frame(stamp_ns, image, encoding, frame.intrinsics, frame.prior)
 

@@ -67,3 +67,12 @@ def test_strip_tracker_flags_turns_and_counts_strips():
     assert turns == [False, False, False, False, True, True, True, True, False, False]
     assert strips[0] == strips[3] == 0 and strips[-1] > 0
     assert yaw_difference_deg(359.0, 1.0) == 2.0
+
+
+def test_a_turn_s_heading_steps_are_no_strips():
+    tracker = StripTracker()
+    # Strip 0 north, a 180 deg turn in two 90 deg steps (two strip ids), strip back south.
+    ids = [tracker.update(yaw)[0] for yaw in [0.0] * 5 + [90.0, 180.0] + [180.0] * 4]
+    assert ids[-1] == 2 and ids[5] == 1
+    assert tracker.strips_flown_since(0) == 1  # strip 0; the turn's id 1 holds no straight image
+    assert tracker.strips_flown_since(1) == 0
