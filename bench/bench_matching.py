@@ -150,6 +150,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--strips', type=int, default=None)
     parser.add_argument('--images-per-strip', type=int, default=None)
     parser.add_argument('--memory-images', type=int, default=0)
+    parser.add_argument('--memory-strip-images', type=int, default=60,
+                        help='straight images per strip of the memory run (the window holds the '
+                        'previous strip: its length sets the plateau)')
     parser.add_argument('-o', '--out', type=Path, default=Path('/tmp/bench_matching'))
     args = parser.parse_args(argv)
     cv2.setNumThreads(1)  # the timings are single core
@@ -195,8 +198,10 @@ def main(argv: list[str] | None = None) -> int:
               f'{r["match_ms"]:>11.1f} {r["rss"][0][1]:>8.0f}->{r["rss"][-1][1]:<8.0f} '
               f'{r["errors"]:>6}')
     if args.memory_images:
-        long_flight = dataclasses.replace(flight, strips=max(2, args.memory_images // 60),
-                                          images_per_strip=60)
+        per_strip = args.memory_strip_images
+        long_flight = dataclasses.replace(flight,
+                                          strips=max(2, -(-args.memory_images // per_strip)),
+                                          images_per_strip=per_strip)
         survey = simulate(survey_config('default', args.seed + 1, long_flight))
         run = run_frontend(survey, MODES['ours'], limit=args.memory_images, rss_every=50,
                            keep_observations=False)

@@ -162,3 +162,13 @@ def test_matching_config_names_a_bad_sweep_or_offset_field(field, value):
     from pv_thermal_matcher.core.config import ConfigError, MatchConfig
     with pytest.raises(ConfigError, match=f'MatchConfig.{field}'):
         MatchConfig(**{field: value})
+
+
+@pytest.mark.parametrize(('field', 'value'), [
+    ('window_images_max', 50),  # below window_images (120)
+    ('window_strips', -1),
+])
+def test_neighbour_config_names_a_bad_window_field(field, value):
+    from pv_thermal_matcher.core.config import ConfigError
+    with pytest.raises(ConfigError, match=f'NeighbourConfig.{field}'):
+        NeighbourConfig(**{field: value})
