@@ -47,8 +47,8 @@ matcher_node:
     frontend.neighbours.window_images: 120
     # earlier strips whose images stay in the window
     frontend.neighbours.window_strips: 1
-    # images kept at most (the memory bound)
-    frontend.neighbours.window_images_max: 600
+    # images kept at most (memory bound); 0: window_images
+    frontend.neighbours.window_images_max: 0
     # frontend.neighbours.max_neighbours (int; see PipelineConfig)
     frontend.neighbours.max_neighbours: 6
     # reserve this many slots for images of other strips

@@ -193,13 +193,14 @@ class NeighbourConfig:
     """Sliding window of neighbour images chosen by predicted footprint overlap (paper 2.3.1)."""
 
     window_images: int = 120  # images kept for matching at least; older ones may be forgotten
-    # ... but the images of the previous ``window_strips`` strips stay, up to
-    # ``window_images_max`` (the memory bound): the adjacent strip's image beside a new one was
-    # taken up to two strip lengths ago. With a plain window of 120 the middle 45 % of every
-    # 165-image strip had no cross-strip tie, each strip hung from its turns and the block
-    # rolled (1000 images: 0.35 deg median rotation error, cameras 0.23/0.40/0.42 m).
+    # Raising ``window_images_max`` keeps the images of the previous ``window_strips`` strips
+    # too: the adjacent strip's image beside a new one was taken up to two strip lengths ago, so
+    # a 120-image window leaves the middle 45 % of 165-image strips without cross-strip ties.
+    # Off by default: the long-gap cross-strip pairs it adds were 74 % correct on a 1000-image
+    # utility survey (95 % without them) and 88 % on the dense one (rooftop aliasing): the
+    # prediction across minutes is not yet good enough (README, Limits).
     window_strips: int = 1  # earlier strips whose images stay in the window
-    window_images_max: int = 600  # images kept at most (the memory bound)
+    window_images_max: int = 0  # images kept at most (memory bound); 0: window_images
     max_neighbours: int = 6
     min_cross_strip: int = 2  # reserve this many slots for images of other strips
     strip_yaw_change_deg: float = 60.0  # heading change that starts a new strip
@@ -211,7 +212,11 @@ class NeighbourConfig:
     def __post_init__(self) -> None:
         check_range(self, 'window_images', 1, 100000)
         check_range(self, 'window_strips', 0, 1000)
-        check_range(self, 'window_images_max', self.window_images, 100000)
+        check_range(self, 'window_images_max', 0, 100000)
+        if 0 < self.window_images_max < self.window_images:
+            msg = (f'NeighbourConfig.window_images_max must be 0 or >= window_images '
+                   f'({self.window_images}), got {self.window_images_max}')
+            raise ConfigError(msg)
         check_range(self, 'max_neighbours', 1, 1000)
         check_range(self, 'min_cross_strip', 0, 1000)
         check_range(self, 'strip_yaw_change_deg', 0.0, 180.0, low_open=True)

@@ -267,10 +267,11 @@ class Frontend:
         """Forget the oldest images beyond ``window_images``, except those of the previous
         ``window_strips`` strips (the next strip is tied to them), up to ``window_images_max``."""
         nc = self._config.neighbours
+        most = max(nc.window_images, nc.window_images_max)
         while len(self._window) > nc.window_images:
             oldest = self._window[next(iter(self._window))]
             if self._strips.strips_flown_since(oldest.strip_id) <= nc.window_strips and \
-                    len(self._window) <= nc.window_images_max:
+                    len(self._window) <= most:
                 break
             self.forget(oldest.stamp_ns)
 
