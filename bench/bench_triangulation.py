@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_matching import rss_mb  # noqa: E402
 from synthetic_ties import sim_survey_ties, similarity_errors  # noqa: E402
 
 # images -> (strips, straight images per strip); two turn images per strip end come on top.
@@ -68,12 +69,6 @@ def _score(est, truth_poses) -> dict:
             'rot_p95_deg': round(float(np.percentile(rot, 95)), 4)}
 
 
-def _rss_mb() -> float:
-    """Current resident set size of this process (MB, Linux /proc)."""
-    with open('/proc/self/statm') as f:
-        return int(f.read().split()[1]) * resource.getpagesize() / 1e6
-
-
 def run_one(images: int, ties: str, seed: int, outliers: float, points: int,
             smoother: dict) -> dict:
     from pv_thermal_matcher.core.config import SmootherConfig
@@ -92,7 +87,7 @@ def run_one(images: int, ties: str, seed: int, outliers: float, points: int,
         out['obs_per_image'] = round(data.total_observations / len(survey), 1)
         out['outlier_fraction'] = round(data.outlier_observations / data.total_observations, 3)
         # The bench's own share of the peak: the survey and its synthetic ties, held throughout.
-        out['rss_mb_bench_data'] = round(_rss_mb(), 0)
+        out['rss_mb_bench_data'] = round(rss_mb(), 0)
         sm = Smoother(SmootherConfig(**{'pixel_sigma_px': 0.5, **smoother}))
         t_start = time.perf_counter()
         for im in data.images:

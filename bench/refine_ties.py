@@ -26,7 +26,6 @@ import json
 import sys
 import time
 from collections import defaultdict
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -36,22 +35,12 @@ import numpy as np
 from pv_thermal_matcher.core.config import SmootherConfig
 from pv_thermal_matcher.core.geometry import CameraIntrinsics
 from pv_thermal_matcher.core.smoother import Smoother
+from pv_thermal_matcher.core.tracks import TrackObservation
 from pv_thermal_matcher.core.types import PosePrior, TieKind
 from pv_thermal_matcher.io.exports import read_cameras_csv, read_tie_points_csv
 from pv_thermal_matcher.sim.evaluate import _poses_from_rows, camera_errors, helmert
 from pv_thermal_matcher.sim.sensors import SensorConfig
 from pv_thermal_matcher.sim.truth import load_truth
-
-
-@dataclass(frozen=True)
-class _Obs:
-    """Duck-type twin of core.frontend.TrackObservation."""
-
-    track_id: int
-    kind: TieKind
-    stamp_ns: int
-    u_px: float
-    v_px: float
 
 
 def _surface_points(truth, tid: np.ndarray, stamps: np.ndarray, uv: np.ndarray,
@@ -103,8 +92,8 @@ def run(run_dir: Path, truth_dir: Path, ties: str, *, images: int, noise_px: flo
                 uv[i] = proj + rng.normal(0.0, noise_px, proj.shape)
     by_image = defaultdict(list)
     for k in np.flatnonzero(keep):
-        by_image[int(st[k])].append(_Obs(int(tid[k]), TieKind.POINT, int(st[k]),
-                                         float(uv[k, 0]), float(uv[k, 1])))
+        by_image[int(st[k])].append(TrackObservation(int(tid[k]), TieKind.POINT, int(st[k]),
+                                                     float(uv[k, 0]), float(uv[k, 1])))
     sensors = SensorConfig()
     sigma, att = np.asarray(sensors.gnss_sigma_m), sensors.attitude_sigma_deg
     sm = Smoother(SmootherConfig(**smoother))
