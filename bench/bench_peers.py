@@ -120,8 +120,9 @@ PAPER_ROWS = """Paper Table 2 (3767 real images, Metashape adjustment of each me
 
 
 def method_command(method: str, bag: Path, run_dir: Path, survey_dir: Path,
-                   colmap_max_runtime_s: int) -> list[str]:
-    """The command line that runs ``method`` on ``bag`` into ``run_dir``."""
+                   colmap_args: Sequence[str]) -> list[str]:
+    """The command line that runs ``method`` on ``bag`` into ``run_dir`` (``colmap_args``:
+    extra options of ``peers/colmap_peer.py``)."""
     common = ['--no-progress']
     if method == 'ours':
         return [_tool('process_bag'), str(bag), '-o', str(run_dir), *common]
@@ -131,7 +132,7 @@ def method_command(method: str, bag: Path, run_dir: Path, survey_dir: Path,
         return [_tool('process_bag'), str(bag), '-o', str(run_dir), '--params', str(params),
                 *common]
     peer = [sys.executable, str(HERE / 'peers' / 'colmap_peer.py'), str(bag), '-o', str(run_dir),
-            '--max-runtime-s', str(colmap_max_runtime_s)]
+            *colmap_args]
     if method == 'colmap':
         return peer
     if method == 'colmap_on_ours':
@@ -235,7 +236,7 @@ def simulate(name: str, survey_dir: Path, seed: int, log: Path) -> tuple[Path, P
 
 
 def run_method(method: str, bag: Path, survey_dir: Path, truth: Path, images: int,
-               colmap_max_runtime_s: int, reuse: bool) -> dict[str, object]:
+               colmap_args: Sequence[str], reuse: bool) -> dict[str, object]:
     """Run (or reuse) one method, score it, and return its comparison row."""
     from pv_thermal_matcher.sim.evaluate import evaluate_run
 
@@ -246,7 +247,7 @@ def run_method(method: str, bag: Path, survey_dir: Path, truth: Path, images: in
     else:
         if run_dir.exists():
             shutil.rmtree(run_dir)  # the bench's own folder; process_bag never overwrites
-        cmd = method_command(method, bag, run_dir, survey_dir, colmap_max_runtime_s)
+        cmd = method_command(method, bag, run_dir, survey_dir, colmap_args)
         measured = run_measured(cmd, survey_dir / 'logs' / f'{method}.log', single_core_env())
         run_dir.mkdir(parents=True, exist_ok=True)
         record.write_text(json.dumps(measured.__dict__) + '\n')
@@ -272,7 +273,7 @@ def gnss_row(truth: Path, survey_dir: Path, images: int) -> dict[str, object]:
 
 
 def bench_survey(name: str, out: Path, methods: Sequence[str], *, seed: int,
-                 colmap_max_runtime_s: int, reuse: bool, report: bool,
+                 colmap_args: Sequence[str], reuse: bool, report: bool,
                  fresh: Sequence[str] = (), docs_example: Path | None = None,
                  given: tuple[Path, Path] | None = None) -> list[dict]:
     """Run, score and tabulate every method on one survey (``given``: its bag and truth)."""
@@ -283,7 +284,7 @@ def bench_survey(name: str, out: Path, methods: Sequence[str], *, seed: int,
     rows = [gnss_row(truth, survey_dir, images)]
     for method in methods:
         print(f'[{name}] {method} ...', flush=True)
-        rows.append(run_method(method, bag, survey_dir, truth, images, colmap_max_runtime_s,
+        rows.append(run_method(method, bag, survey_dir, truth, images, colmap_args,
                                reuse and method not in fresh))
         print(f'[{name}] {method}: {rows[-1]["wall s/image"]} s/image, '
               f'{rows[-1]["peak MB"]} MB', flush=True)
@@ -330,6 +331,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--colmap-max-runtime-s', type=int, default=-1,
                         help='COLMAP mapper time budget (default: none)')
+    parser.add_argument('--colmap-max-neighbors', type=int, default=350,
+                        help='COLMAP spatial matching: neighbours per image (default 350, the '
+                             'paper\'s setting; COLMAP\'s own default is 50)')
     parser.add_argument('--reuse', action='store_true',
                         help='keep runs that already have measured.json (rescore only)')
     parser.add_argument('--fresh', nargs='+', default=[], choices=METHODS,
@@ -339,6 +343,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help='also write the default survey\'s report into DIR with linked '
                              'PNGs and a README.md (docs/report_example)')
     ns = parser.parse_args(argv)
+    colmap_args = ['--max-runtime-s', str(ns.colmap_max_runtime_s),
+                   '--max-neighbors', str(ns.colmap_max_neighbors)]
     methods = list(ns.methods)
     if 'colmap_on_ours' in methods and 'ours' not in methods and not ns.reuse:
         methods.insert(0, 'ours')
@@ -346,12 +352,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if ns.truth is None:
             parser.error('--bag needs --truth (the simulator\'s truth folder)')
         bench_survey(ns.name, ns.output, methods, seed=ns.seed,
-                     colmap_max_runtime_s=ns.colmap_max_runtime_s, reuse=ns.reuse,
+                     colmap_args=colmap_args, reuse=ns.reuse,
                      report=not ns.no_report, fresh=ns.fresh, given=(ns.bag, ns.truth))
         return 0
     for name in ns.surveys:
         bench_survey(name, ns.output, methods, seed=ns.seed,
-                     colmap_max_runtime_s=ns.colmap_max_runtime_s, reuse=ns.reuse,
+                     colmap_args=colmap_args, reuse=ns.reuse,
                      report=not ns.no_report, fresh=ns.fresh,
                      docs_example=ns.docs_example if name == 'default' else None)
     return 0

@@ -446,12 +446,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--max-runtime-s', type=int, default=-1,
                         help='mapper time budget in seconds (default: none)')
     parser.add_argument('--threads', type=int, default=1, help='COLMAP threads (default 1)')
+    parser.add_argument('--max-neighbors', type=int, default=ColmapPeerConfig.max_num_neighbors,
+                        help='spatial matching: neighbours per image (default %(default)s, '
+                             'the paper\'s setting)')
     parser.add_argument('--keep-images', action='store_true',
                         help='keep the PNGs COLMAP read (work/images)')
     ns = parser.parse_args(argv)
     from pv_thermal_matcher.io import exports
 
-    config = ColmapPeerConfig(max_runtime_s=ns.max_runtime_s, num_threads=ns.threads)
+    config = ColmapPeerConfig(max_runtime_s=ns.max_runtime_s, num_threads=ns.threads,
+                              max_num_neighbors=ns.max_neighbors)
     t0 = time.perf_counter()
     assembler = FrameAssembler()
     frames = _PriorRecorder(frames_from_bag(ns.bag, assembler))
