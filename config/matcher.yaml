@@ -69,6 +69,8 @@ matcher_node:
     frontend.matching.align_margin_min: 0.01
     # the same for pairs with a strip-end turn image
     frontend.matching.turn_align_margin_min: 0.05
+    # frontend.matching.turn_loop_closure (bool; see PipelineConfig)
+    frontend.matching.turn_loop_closure: true
     # descriptor search radius after the coarse alignment
     frontend.matching.gate_radius_px: 8.0
     # platform.md: 5 deg gate on predicted orientation

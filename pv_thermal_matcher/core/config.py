@@ -241,6 +241,12 @@ class MatchConfig:
     # (correlation units) is ambiguous (pure repetition in the overlap) and not matched.
     align_margin_min: float = 0.01
     turn_align_margin_min: float = 0.05  # the same for pairs with a strip-end turn image
+    # A new turn image's pair whose margin falls between align_margin_min and
+    # turn_align_margin_min is held, not dropped, while both images are in the window; a later
+    # image that matches both closes a triangle with it, and the held pair is accepted when
+    # the three pairs' ground offsets add up (within offset_tolerance_m). The later image's own
+    # alignment error cancels in that loop; a repetition-shifted held pair does not.
+    turn_loop_closure: bool = True
     gate_radius_px: float = 8.0  # descriptor search radius after the coarse alignment
     line_angle_gate_deg: float = 5.0  # platform.md: 5 deg gate on predicted orientation
     point_ratio: float = 0.85  # ratio test among the candidates inside the gate
@@ -308,7 +314,7 @@ class MatchConfig:
         check_range(self, 'plane_sweep_pairs', 1, 20)
         check_range(self, 'plane_sweep_margin', 0.0, 1.0)
         check_range(self, 'plane_sweep_radius_px', 1.0, 500.0)
-        check_bool(self, 'chain_offsets', 'offset_predictions')
+        check_bool(self, 'chain_offsets', 'offset_predictions', 'turn_loop_closure')
         check_range(self, 'min_line_ties_for_points', 6, 100000)
         check_range(self, 'pair_conflicts_min', 1, 100000)
 

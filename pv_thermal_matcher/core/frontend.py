@@ -81,6 +81,7 @@ class _Ties:
     uv_b: np.ndarray
     kinds: list
     h_ab: np.ndarray | None = None  # the pair's refined mapping (None: SIFT baseline)
+    held: bool = False  # a turn pair aligned by a margin only a closed loop can confirm
 
     def drop(self) -> _Ties:
         return _Ties([], [], self.uv_a[:0], self.uv_b[:0], [], self.h_ab)
@@ -104,6 +105,11 @@ class Frontend:
         self._tracks = TrackBook()
         self._strips = StripTracker(config.neighbours, config.criteria)
         self._offsets = OffsetBook()
+        # Held turn pairs by (a, b) stamps: their ties and b's ground offset minus a's (EN m)
+        # (MatchConfig.turn_loop_closure).
+        self._held: dict[tuple[int, int], tuple[_Ties, np.ndarray]] = {}
+        self.held_pairs_confirmed = 0  # held turn pairs a later image's loop accepted
+        self.held_pairs_expired = 0  # held turn pairs forgotten unconfirmed (their ties dropped)
 
     def _ms(self, t0: float) -> float:
         return (self._clock() - t0) * 1e3
@@ -121,6 +127,9 @@ class Frontend:
         self._window.pop(stamp_ns, None)
         self._tracks.forget(stamp_ns)
         self._offsets.forget(stamp_ns)
+        for key in [k for k in self._held if stamp_ns in k]:
+            del self._held[key]
+            self.held_pairs_expired += 1
 
     def process(self, frame: Frame, *, ground_height_m: float,
                 refined_poses: Mapping[int, CameraPose] | None = None) -> FrontendOutput:
@@ -219,6 +228,8 @@ class Frontend:
         offset_b = self._start_offset() if chain else None
         measured: list[tuple[int, int, np.ndarray]] = []  # (pair index, family, offset of b)
         pair_ties: list[tuple[_Stored, _Ties, NeighbourStats]] = []
+        edges: dict[int, np.ndarray] = {}  # stored stamp -> offset of b minus a's, this image
+        held: list[tuple[int, _Ties, np.ndarray]] = []  # (stored stamp, ties, offset difference)
         for choice in choices:
             old = self._window[choice.stamp_ns]
             nstats = NeighbourStats(choice.stamp_ns, choice.overlap, matched=True)
@@ -235,10 +246,16 @@ class Frontend:
                 used_b = offset_b.en_m if same else np.zeros(2)
                 pose_a, pose_bc = corrected_pose(pose_a, used_a), corrected_pose(pose_b, used_b)
                 ties = self._pair(old, new, pose_a, pose_bc, ground_height_m, surface_m, stats,
-                                  nstats)
+                                  nstats, hold=cfg.matching.turn_loop_closure)
                 delta = self._measured_shift(ties, nstats, pose_a, pose_bc, old, new, surface_m)
-                if delta is not None and offset_a is not None and offset_a.measured:
-                    cand = offset_a.en_m + delta + used_b - used_a
+                if delta is not None:
+                    edges[old.stamp_ns] = delta + used_b - used_a
+                if ties.held:
+                    if delta is not None:
+                        held.append((old.stamp_ns, ties, edges[old.stamp_ns]))
+                    ties = ties.drop()
+                elif delta is not None and offset_a is not None and offset_a.measured:
+                    cand = offset_a.en_m + edges[old.stamp_ns]
                     measured.append((len(pair_ties), offset_a.family, cand))
                     offset_b = self._updated_offset(offset_b, measured)
             else:
@@ -259,6 +276,9 @@ class Frontend:
                                             ties.kinds):
                 observations.extend(self._tracks.link(old.stamp_ns, ka, tuple(ua), new.stamp_ns,
                                                       kb, tuple(ub), kind))
+        if chain:
+            accepted = {old.stamp_ns for old, ties, _ in pair_ties if ties.keys_b}
+            observations.extend(self._close_loops(new.stamp_ns, edges, accepted, held))
         self._window[new.stamp_ns] = new
         self._evict()
         return observations
@@ -327,9 +347,10 @@ class Frontend:
     def _measured_shift(self, ties: _Ties, nstats: NeighbourStats, pose_a: CameraPose,
                         pose_b: CameraPose, old: _Stored, new: _Stored,
                         surface_m: float) -> np.ndarray | None:
-        """The ground correction an accepted pair measured, or None (not matched, too few ties)."""
+        """The ground correction an accepted (or held) pair measured, or None (not matched, too
+        few ties)."""
         mc = self._config.matching
-        if not nstats.matched or ties.h_ab is None or \
+        if not (nstats.matched or ties.held) or ties.h_ab is None or \
                 len(ties.keys_b) < mc.min_line_ties_for_points:
             return None
         plane = surface_m + mc.feature_height_m
@@ -377,10 +398,11 @@ class Frontend:
 
     def _pair(self, old: _Stored, new: _Stored, pose_a: CameraPose, pose_b: CameraPose,
               ground_height_m: float, surface_m: float, stats: FrameStats,
-              nstats: NeighbourStats) -> _Ties:
+              nstats: NeighbourStats, hold: bool = False) -> _Ties:
         """Match, apply the criteria and cut endpoints for one pair. ``surface_m``: the local
         ground of the line plane (the mean ground, or higher over a rooftop array); points
-        are cut at the mean ground."""
+        are cut at the mean ground. ``hold``: a new turn image's pair aligned by a margin
+        between the normal and the turn minimum comes back ``held`` (see ``_close_loops``)."""
         cfg, cc = self._config, self._config.criteria
         t0 = self._clock()
         mc = cfg.matching
@@ -390,10 +412,12 @@ class Frontend:
         # trigger delay becomes a rotation): its alignment must be unambiguous by a wider
         # margin. Later straight-flight images tie it at the normal margin.
         margin_min = mc.turn_align_margin_min if new.turn else mc.align_margin_min
+        hold = hold and new.turn and mc.align_margin_min < margin_min
         m = match_pair(old.points, old.lines, old.small, new.points, new.lines, new.small,
                        pose_a=pose_a, pose_b=pose_b, intrinsics_a=old.intrinsics,
                        intrinsics_b=new.intrinsics, ground_height_m=surface_m,
-                       sigma_px=sigma, config=cfg.matching, margin_min=margin_min)
+                       sigma_px=sigma, config=cfg.matching,
+                       margin_min=mc.align_margin_min if hold else margin_min)
         stats.time_matching_ms += self._ms(t0)
         t0 = self._clock()
         nstats.matched = not m.align_margin < margin_min  # ambiguous: not matched
@@ -449,8 +473,9 @@ class Frontend:
         nstats.accepted_line_matches = int(len(np.unique(li[keep[:len(li)]])))
         nstats.accepted_point_matches = int(keep[len(li):].sum())
         stats.time_criteria_ms += self._ms(t0)
+        held = hold and not nstats.matched and len(idx) > 0
         return _Ties([keys_a[i] for i in idx], [keys_b[i] for i in idx], uv_a[idx], uv_b[idx],
-                     [kinds[i] for i in idx], m.h_ab)
+                     [kinds[i] for i in idx], m.h_ab, held)
 
     def _line_criteria(self, old: _Stored, new: _Stored, m: PairMatches,
                        stats: FrameStats) -> np.ndarray:
@@ -481,6 +506,34 @@ class Frontend:
             stats.rejected_coordinate_difference += int((~ok).sum())
             pairs = pairs[ok]
         return pairs
+
+    def _close_loops(self, stamp_ns: int, edges: dict[int, np.ndarray], accepted: set[int],
+                     held: list[tuple[int, _Ties, np.ndarray]]) -> list[TrackObservation]:
+        """Accept the held turn pairs that the new image closes a loop with, hold this image's
+        own, and return the observations the accepted held pairs add.
+
+        A held pair (a, b) measured b's ground offset minus a's; the new image c measured its
+        own against both. When d_ac - d_bc equals d_ab within ``offset_tolerance_m``, the
+        three agree: c's own alignment error cancels in that difference, while a held pair
+        aligned one module or row off leaves the repetition's shift in it.
+        """
+        tol = self._config.matching.offset_tolerance_m
+        observations: list[TrackObservation] = []
+        mine = {a: d for a, d in edges.items() if a in accepted or any(a == h for h, _, _ in held)}
+        for (a, b), (ties, d_ab) in list(self._held.items()):
+            if a not in mine or b not in mine:
+                continue
+            if not float(np.linalg.norm(mine[a] - mine[b] - d_ab)) <= tol:
+                continue
+            del self._held[(a, b)]
+            self.held_pairs_confirmed += 1
+            for ka, kb, ua, ub, kind in zip(ties.keys_a, ties.keys_b, ties.uv_a, ties.uv_b,
+                                            ties.kinds):
+                observations.extend(self._tracks.link_stored(a, ka, tuple(ua), b, kb,
+                                                             tuple(ub), kind))
+        for a, ties, d in held:
+            self._held[(a, stamp_ns)] = (ties, d)
+        return observations
 
     def _consistent_pairs(self, pair_ties: list, stats: FrameStats) -> list:
         """Coordinate difference across pairs: drop a pair whose ties contradict the image's

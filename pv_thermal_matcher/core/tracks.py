@@ -50,6 +50,18 @@ class TrackBook:
         self._by_image.pop(stamp_ns, None)
         self._tracks_in_image.pop(stamp_ns, None)
 
+    def link_stored(self, stamp_a: int, key_a: FeatureKey, uv_a: tuple[float, float],
+                    stamp_b: int, key_b: FeatureKey, uv_b: tuple[float, float],
+                    kind: TieKind) -> list[TrackObservation]:
+        """Record a match between two stored images (a pair accepted after both arrived): the
+        track of whichever feature has one is extended to the other; same rules as
+        :meth:`link`."""
+        if self.track_of(stamp_a, key_a) is None and self.track_of(stamp_b, key_b) is not None:
+            return self.link(stamp_b, key_b, uv_b, stamp_a, key_a, uv_a, kind)
+        if stamp_b not in self._by_image:
+            return []
+        return self.link(stamp_a, key_a, uv_a, stamp_b, key_b, uv_b, kind)
+
     def track_of(self, stamp_ns: int, key: FeatureKey) -> int | None:
         return self._by_image.get(stamp_ns, {}).get(key)
 

@@ -153,10 +153,46 @@ def test_plane_sweep_matches_a_rooftop_array_the_ground_plane_aliases():
     assert precision[()] < 0.5
 
 
+def test_a_held_turn_pair_is_accepted_when_a_later_image_closes_the_loop():
+    """The first strip-end turn of the utility benchmark survey (seed 0): the first turn image
+    aligns to the strip's last image by less than the turn margin. Held, that pair is accepted
+    when the second turn image's pairs to both agree with its ground offset."""
+    import dataclasses
+    from collections import defaultdict
+
+    from pv_thermal_matcher.core.pipeline import PipelineConfig
+    from pv_thermal_matcher.sim.scene import scene_preset
+
+    sv = simulate(SurveyConfig(layout='utility', seed=0, flight=FlightConfig(),
+                               scene=scene_preset('utility', row_azimuth_deg=215.0)))
+    frames = [sv.frame(i).as_frame() for i in range(9, 15)]
+    turn = frames[3].stamp_ns  # image 12, the first one on the turn
+    assert sv.truth.strips[turn] == -1
+    ground = float(sv.prior(0).pose.position_enu_m[2] - PipelineConfig().flight_height_m)
+    partners, confirmed = {}, {}
+    for loop in (False, True):
+        base = FrontendConfig()
+        frontend = Frontend(dataclasses.replace(base, matching=dataclasses.replace(
+            base.matching, turn_loop_closure=loop)))
+        obs = [o for f in frames for o in frontend.process(f, ground_height_m=ground).observations]
+        images = defaultdict(set)
+        for o in obs:
+            images[o.track_id].add(o.stamp_ns)
+        partners[loop] = set().union(*(s for s in images.values() if turn in s)) - {turn}
+        confirmed[loop] = frontend.held_pairs_confirmed
+        metrics = tie_point_metrics(sv.truth, [TieRow(o.track_id, o.stamp_ns, o.u_px, o.v_px)
+                                               for o in obs])
+        assert metrics['pair_precision'] > 0.995  # 0.9976 / 0.9974 (out of 1697 / 1957 pairs)
+    assert confirmed == {False: 0, True: confirmed[True]} and confirmed[True] >= 1
+    assert len(partners[True]) >= 2 > len(partners[False])
+    assert frames[2].stamp_ns in partners[True]  # the strip's last image
+
+
 @pytest.mark.parametrize('field, value', [('plane_sweep_heights_m', ('high',)),
                                           ('plane_sweep_heights_m', (500.0,)),
                                           ('align_rotations_deg', ()),
                                           ('chain_offsets', 1),
+                                          ('turn_loop_closure', 'no'),
                                           ('offset_predictions', 'yes')])
 def test_matching_config_names_a_bad_sweep_or_offset_field(field, value):
     from pv_thermal_matcher.core.config import ConfigError, MatchConfig

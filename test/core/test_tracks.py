@@ -47,3 +47,21 @@ def test_forgotten_images_take_no_links_and_ids_keep_counting():
     book.add_image(30)
     obs = book.link(30, ('p', 4), (0, 0), 20, ('p', 9), (0, 0), P)
     assert obs[0].track_id == 1
+
+
+def test_a_pair_of_two_stored_images_extends_whichever_feature_has_a_track():
+    book = TrackBook()
+    book.add_image(10)
+    book.link(10, ('p', 1), (0, 0), 30, ('p', 4), (2, 2), P)  # track 0 in images 10 and 30
+    book.add_image(20)
+    # A pair (20, 30) accepted later: 20's feature has no track, 30's has: 20 joins track 0.
+    obs = book.link_stored(20, ('p', 9), (1, 1), 30, ('p', 4), (2, 2), P)
+    assert [(o.track_id, o.stamp_ns) for o in obs] == [(0, 20)]
+    # The other way round: a's feature has the track.
+    obs = book.link_stored(10, ('p', 1), (0, 0), 40, ('p', 2), (3, 3), P)
+    assert obs == []  # image 40 is unknown (never added, or forgotten): nothing recorded
+    book.add_image(40)
+    assert [(o.track_id, o.stamp_ns) for o in
+            book.link_stored(10, ('p', 1), (0, 0), 40, ('p', 2), (3, 3), P)] == [(0, 40)]
+    # Neither has a track: a new one with both observations.
+    assert len(book.link_stored(20, ('p', 5), (0, 0), 40, ('p', 6), (0, 0), P)) == 2
