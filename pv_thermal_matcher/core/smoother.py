@@ -42,6 +42,7 @@ from __future__ import annotations
 import math
 import re
 import time
+from array import array
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -98,19 +99,41 @@ class _Camera:
         self.cal = cal
         self.pose = _pose3(prior.pose)
         self.aligned = False
-        self.tracks: list[int] = []
+        self.tracks = array('q')  # ids of the tracks it observes
 
 
 class _Track:
+    """One tie track, its observations in compact arrays (not a Python object per
+    observation: at the paper's 3767 images that is millions of them)."""
+
     __slots__ = ('kind', 'cams', 'uv', 'raw', 'active', 'point')
 
     def __init__(self, kind: TieKind) -> None:
         self.kind = kind
-        self.cams: list[int] = []
-        self.uv: list[tuple[float, float]] = []  # undistorted pixels (adjustment)
-        self.raw: list[tuple[float, float]] = []  # pixels as observed (export)
-        self.active: list[bool] = []
+        self.cams = array('i')  # camera indices
+        self.uv = array('d')  # undistorted pixels u0, v0, u1, v1, ... (adjustment)
+        self.raw: array | None = None  # pixels as observed (export); None: the same as uv
+        self.active = bytearray()  # 1: in use, 0: rejected
         self.point: np.ndarray | None = None
+
+    def add(self, ci: int, uv: tuple[float, float], raw: tuple[float, float]) -> None:
+        if self.raw is None and raw != uv:
+            self.raw = array('d', self.uv)
+        self.cams.append(ci)
+        self.uv.extend(uv)
+        if self.raw is not None:
+            self.raw.extend(raw)
+        self.active.append(1)
+
+    def uv_at(self, k: int) -> tuple[float, float]:
+        return self.uv[2 * k], self.uv[2 * k + 1]
+
+    def raw_at(self, k: int) -> tuple[float, float]:
+        px = self.uv if self.raw is None else self.raw
+        return px[2 * k], px[2 * k + 1]
+
+    def activate_all(self) -> None:
+        self.active = bytearray(b'\x01') * len(self.cams)
 
     def active_cams(self) -> list[int]:
         return [c for c, a in zip(self.cams, self.active) if a]
@@ -215,7 +238,7 @@ class Smoother:
             keep = [k for k, a in enumerate(t.active) if a or not active_only]
             if not keep:
                 continue
-            obs = tuple(Observation(self._cams[t.cams[k]].stamp_ns, *t.raw[k]) for k in keep)
+            obs = tuple(Observation(self._cams[t.cams[k]].stamp_ns, *t.raw_at(k)) for k in keep)
             acc = sums.get(tid)
             rms = math.sqrt(acc[0] / acc[1]) if acc else float('nan')
             out.append(TiePoint(tid, t.kind, obs, None if t.point is None else t.point.copy(),
@@ -310,12 +333,7 @@ class Smoother:
                 if ci in t.cams:
                     up.dropped_observations += 1
                     continue
-                t.cams.append(ci)
-                raw_uv = (float(r[0]), float(r[1]))
-                # Without distortion both are the same pixel: share the tuple (memory at scale).
-                t.uv.append((float(u[0]), float(u[1])) if distorted else raw_uv)
-                t.raw.append(raw_uv)
-                t.active.append(True)
+                t.add(ci, (float(u[0]), float(u[1])), (float(r[0]), float(r[1])))
                 cam.tracks.append(tid)
                 touched.add(tid)
         return touched
@@ -331,7 +349,7 @@ class Smoother:
             k = t.cams.index(ci)
             if t.active[k]:
                 pts.append(t.point)
-                uvs.append(t.uv[k])
+                uvs.append(t.uv_at(k))
         if len(pts) < cfg.min_resection_points:
             return False
         obj = np.array(pts, dtype=np.float64)
@@ -391,7 +409,7 @@ class Smoother:
             cam = self._cams[t.cams[k]]
             r = cam.pose.rotation().matrix()
             c = cam.pose.translation()
-            u, v = t.uv[k]
+            u, v = t.uv_at(k)
             d = r @ np.array([(u - cam.intrinsics.cx_px) / cam.intrinsics.fx_px,
                               (v - cam.intrinsics.cy_px) / cam.intrinsics.fy_px, 1.0])
             d /= np.linalg.norm(d)
@@ -423,7 +441,7 @@ class Smoother:
         cal = np.array([[c.intrinsics.fx_px, c.intrinsics.fy_px, c.intrinsics.cx_px,
                          c.intrinsics.cy_px] for c in cams])
         uv, depth = _project(rot, cen, cal, np.repeat(point[None], len(ks), 0))
-        res = np.linalg.norm(uv - np.array([t.uv[k] for k in ks]), axis=1)
+        res = np.linalg.norm(uv - np.array([t.uv_at(k) for k in ks]), axis=1)
         res[~(depth > 0)] = np.inf
         return res
 
@@ -443,7 +461,7 @@ class Smoother:
                         for c in used])
         j = lut[cam_idx]
         pts = np.array([self._tracks[tid].point for tid, _ in pairs])
-        meas = np.array([self._tracks[tid].uv[k] for tid, k in pairs])
+        meas = np.array([self._tracks[tid].uv_at(k) for tid, k in pairs])
         uv, depth = _project(rot[j], cen[j], cal[j], pts)
         res = np.linalg.norm(uv - meas, axis=1)
         res[~(depth > 0)] = np.inf
@@ -499,7 +517,7 @@ class Smoother:
         # The window rejections were made against partial solutions: judge every observation
         # again against the global one (the Cauchy kernel carries the start).
         for t in self._tracks.values():
-            t.active = [True] * len(t.cams)
+            t.activate_all()
         # Tracks that could not be triangulated early may have enough aligned views now.
         self._triangulate([tid for tid, t in self._tracks.items() if t.point is None], up)
         self._global(up, wide=False)
@@ -532,7 +550,7 @@ class Smoother:
             cam.aligned = False
         for t in self._tracks.values():
             t.point = None
-            t.active = [True] * len(t.cams)
+            t.activate_all()
         self._triangulate(list(self._tracks), up)
         self._global(up, wide=True)
         up.time_ms = (time.perf_counter() - t0) * 1e3
@@ -612,13 +630,13 @@ class Smoother:
             for k, ci in obs:
                 if ci in free_set:
                     graph.add(gtsam.GenericProjectionFactorCal3_S2(
-                        np.array(t.uv[k]), noise, X(ci), L(tid), self._cams[ci].cal))
+                        np.array(t.uv_at(k)), noise, X(ci), L(tid), self._cams[ci].cal))
                 else:
                     cam = fixed.get(ci)
                     if cam is None:
                         cam = fixed[ci] = gtsam.PinholeCameraCal3_S2(self._cams[ci].pose,
                                                                      self._cams[ci].cal)
-                    graph.add(gtsam.TriangulationFactorCal3_S2(cam, np.array(t.uv[k]), noise,
+                    graph.add(gtsam.TriangulationFactorCal3_S2(cam, np.array(t.uv_at(k)), noise,
                                                                L(tid)))
                 used.append((tid, k))
         return graph, values, used
@@ -751,7 +769,7 @@ class Smoother:
             if ok:
                 continue
             t = self._tracks[tid]
-            t.active[k] = False
+            t.active[k] = 0
             stamp = self._cams[t.cams[k]].stamp_ns
             up.rejected_by_stamp[stamp] = up.rejected_by_stamp.get(stamp, 0) + 1
             count += 1

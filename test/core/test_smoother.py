@@ -176,3 +176,33 @@ def test_a_solution_bent_by_metres_is_refined_from_the_priors(survey):
     assert up.restarted
     pos, _ = _errors(survey, sm)
     assert np.all(pos < 0.15), pos
+
+
+def test_distorted_pixels_are_adjusted_undistorted_and_exported_as_observed(survey):
+    """A lens with distortion: the tracks hold the undistorted pixels for the adjustment and
+    the pixels as observed for the exports."""
+    import dataclasses
+
+    import cv2
+
+    lens = dataclasses.replace(survey.intrinsics, distortion=(-0.08, 0.02, 0.0005, -0.0003))
+    k = lens.matrix
+    observed = {}
+    sm = Smoother(CONFIG)
+    for im in survey.images:
+        uv = np.array([[o.u_px, o.v_px] for o in im.observations],
+                      dtype=np.float64).reshape(-1, 2)
+        rays = np.linalg.solve(k, np.vstack([uv.T, np.ones(len(uv))])).T
+        raw, _ = cv2.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), k,
+                                   np.array(lens.distortion)) if len(uv) else (np.zeros((0, 2)), 0)
+        obs = [SyntheticObservation(o.track_id, o.kind, o.stamp_ns, float(r[0]), float(r[1]))
+               for o, r in zip(im.observations, raw.reshape(-1, 2))]
+        observed.update({(o.track_id, o.stamp_ns): (o.u_px, o.v_px) for o in obs})
+        sm.add_image(im.stamp_ns, im.prior, lens, obs)
+    sm.refine()
+    tps = [t for t in sm.tie_points() if t.position_enu_m is not None]
+    shifted = [math.dist(observed[(t.track_id, o.stamp_ns)], (o.u_px, o.v_px))
+               for t in tps for o in t.observations]
+    assert max(shifted) == 0.0  # exported as observed, bit for bit
+    assert np.nanmedian([t.reprojection_rms_px for t in tps]) < 1.0  # adjusted undistorted
+    assert sum(e.aligned for e in sm.camera_estimates()) == len(survey.images)
