@@ -275,7 +275,7 @@ def gnss_row(truth: Path, survey_dir: Path, images: int) -> dict[str, object]:
 def bench_survey(name: str, out: Path, methods: Sequence[str], *, seed: int,
                  colmap_args: Sequence[str], reuse: bool, report: bool,
                  fresh: Sequence[str] = (), docs_example: Path | None = None,
-                 given: tuple[Path, Path] | None = None) -> list[dict]:
+                 given: tuple[Path, Path] | None = None, note: str = '') -> list[dict]:
     """Run, score and tabulate every method on one survey (``given``: its bag and truth)."""
     survey_dir = out / name
     survey_dir.mkdir(parents=True, exist_ok=True)
@@ -290,8 +290,9 @@ def bench_survey(name: str, out: Path, methods: Sequence[str], *, seed: int,
               f'{rows[-1]["peak MB"]} MB', flush=True)
     origin = (f'bag {bag}' if given else
               f'simulate_flight {" ".join([*SURVEYS[name], "--seed", str(seed)])}')
-    text = (f'Survey {name!r}: {images} images ({origin}); every method in its '
-            f'own process, one after the other, on this machine ({os.cpu_count()} cores)\n\n'
+    how = note or 'every method in its own process, one after the other'
+    text = (f'Survey {name!r}: {images} images ({origin}); {how}, on this machine '
+            f'({os.cpu_count()} cores)\n\n'
             f'{format_table(rows)}\n\n{NOTES}\n')
     print('\n' + text, flush=True)
     (survey_dir / 'comparison.md').write_text(text + '\n' + PAPER_ROWS + '\n')
@@ -339,6 +340,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument('--fresh', nargs='+', default=[], choices=METHODS,
                         help='with --reuse: run these methods again anyway')
     parser.add_argument('--no-report', action='store_true', help='no HTML report')
+    parser.add_argument('--note', default='', help='how the runs were made, for the table\'s '
+                        'heading (default: every method in its own process, one after the '
+                        'other)')
     parser.add_argument('--docs-example', type=Path, default=None, metavar='DIR',
                         help='also write the default survey\'s report into DIR with linked '
                              'PNGs and a README.md (docs/report_example)')
@@ -353,12 +357,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.error('--bag needs --truth (the simulator\'s truth folder)')
         bench_survey(ns.name, ns.output, methods, seed=ns.seed,
                      colmap_args=colmap_args, reuse=ns.reuse,
-                     report=not ns.no_report, fresh=ns.fresh, given=(ns.bag, ns.truth))
+                     report=not ns.no_report, fresh=ns.fresh, given=(ns.bag, ns.truth),
+                     note=ns.note)
         return 0
     for name in ns.surveys:
         bench_survey(name, ns.output, methods, seed=ns.seed,
                      colmap_args=colmap_args, reuse=ns.reuse,
-                     report=not ns.no_report, fresh=ns.fresh,
+                     report=not ns.no_report, fresh=ns.fresh, note=ns.note,
                      docs_example=ns.docs_example if name == 'default' else None)
     return 0
 
