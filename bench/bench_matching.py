@@ -35,7 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pv_thermal_matcher.core.config import FrontendConfig
+from pv_thermal_matcher.core.config import FrontendConfig, unflatten
 from pv_thermal_matcher.core.frontend import Frontend
 from pv_thermal_matcher.core.pipeline import PipelineConfig
 from pv_thermal_matcher.io.exports import (
@@ -127,6 +127,19 @@ def write_run(run_dir: Path, survey, observations) -> None:
     write_cameras_csv(run_dir / 'cameras.csv', camera_rows(stamps, priors, survey.enu))
 
 
+def _settings(items: list[str], parser: argparse.ArgumentParser) -> dict:
+    """``FIELD=VALUE`` strings -> ``{field: value}``, each value parsed as YAML."""
+    import yaml
+
+    out = {}
+    for item in items:
+        name, sep, text = item.partition('=')
+        if not sep:
+            parser.error(f'--set takes FIELD=VALUE, got {item!r}')
+        out[name.strip()] = yaml.safe_load(text)
+    return out
+
+
 def _median(values) -> float:
     return float(np.median(values)) if len(values) else float('nan')
 
@@ -153,8 +166,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--memory-strip-images', type=int, default=60,
                         help='straight images per strip of the memory run (the window holds the '
                         'previous strip: its length sets the plateau)')
+    parser.add_argument('--set', nargs='+', default=[], metavar='FIELD=VALUE',
+                        help="front-end settings of the 'ours' mode, e.g. "
+                        'matching.turn_loop_closure=false (values in YAML)')
     parser.add_argument('-o', '--out', type=Path, default=Path('/tmp/bench_matching'))
     args = parser.parse_args(argv)
+    modes = dict(MODES)
+    if args.set:
+        modes['ours'] = unflatten(FrontendConfig, _settings(args.set, parser))
     cv2.setNumThreads(1)  # the issue's timings are single core
     flight = FlightConfig()
     if args.strips is not None:
@@ -169,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
         save_truth(truth_dir, survey.truth, seed=args.seed, priors=priors)
         for mode in args.modes:
             t0 = time.perf_counter()
-            run = run_frontend(survey, MODES[mode])
+            run = run_frontend(survey, modes[mode])
             wall = time.perf_counter() - t0
             run_dir = args.out / name / mode
             write_run(run_dir, survey, run['observations'])
