@@ -131,6 +131,12 @@ class Frontend:
             del self._held[key]
             self.held_pairs_expired += 1
 
+    def release(self) -> None:
+        """Forget every window image (the survey is over: nothing more will be matched); the
+        tracks keep their ids. Frees the stored features before the global refinement."""
+        for stamp in list(self._window):
+            self.forget(stamp)
+
     def process(self, frame: Frame, *, ground_height_m: float,
                 refined_poses: Mapping[int, CameraPose] | None = None) -> FrontendOutput:
         """Classify, extract, select neighbours, match, apply criteria, extend tracks.

@@ -17,7 +17,7 @@ import numpy as np
 from .config import FrontendConfig, SmootherConfig, check_range
 from .errors import ConfigError, InputError, PvThermalError
 from .frontend import Frontend
-from .smoother import Smoother
+from .smoother import Smoother, release_freed_memory
 from .types import Frame, FrameResult, FrameStats, SurveyResult
 
 
@@ -155,9 +155,13 @@ class Pipeline:
     def finish(self) -> SurveyResult:
         """Global refinement (batch LM over all images and tie points, post-adjustment
         rejection), then every camera and tie point. The frame stats carry the final
-        ``aligned`` flags and the rejections made against the global solution."""
+        ``aligned`` flags and the rejections made against the global solution. The front
+        end's window is released first (its features are not needed any more), so later
+        frames are matched against nothing."""
+        self.frontend.release()
         if self.config.smoother.global_refinement and self.smoother.image_count:
             up = self.smoother.refine()
+            release_freed_memory()  # the LM's freed GBs, before the exports allocate
             # The global solution judges every observation again: its counts replace the
             # window counts made against partial solutions.
             for stamp, stats in self._stats.items():

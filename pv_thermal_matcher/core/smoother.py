@@ -159,6 +159,22 @@ def _project(rotations: np.ndarray, centres: np.ndarray, cal: np.ndarray,
     return np.stack([u, v], axis=1), depth
 
 
+def release_freed_memory() -> bool:
+    """Hand the heap that a large adjustment freed back to the OS (glibc ``malloc_trim``).
+
+    The global LM allocates its linear systems by the GB and frees them on return, but glibc
+    keeps freed heap mapped, so everything allocated afterwards (exports, messages) stacks on
+    top of the refinement's peak. Returns False where there is no glibc (nothing to do)."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library('c') or 'libc.so.6')
+        return bool(libc.malloc_trim(0))
+    except (OSError, AttributeError):
+        return False
+
+
 def post_adjustment_inliers(residuals_px: np.ndarray, *, factor: float, min_px: float,
                             max_rounds: int) -> np.ndarray:
     """The paper's 2.2.3 criterion: boolean mask (N,) of residual norms (N,) in pixels that stay.

@@ -66,6 +66,14 @@ def test_per_frame_results_carry_stats_tie_points_and_changed_cameras(processed)
     assert len(final.frame_stats) == len(results)
 
 
+def test_finish_releases_the_matching_window(processed):
+    pipe, _, final = processed
+    assert pipe.frontend.window_stamps == ()  # the stored features are freed for the refinement
+    # Tie points and tracks are untouched by the release.
+    assert {tp.track_id for tp in final.tie_points} == {tp.track_id for tp in
+                                                        pipe.smoother.tie_points()}
+
+
 def test_a_bad_frame_is_counted_never_raised(processed):
     pipe, results, _ = processed
     bad = [r for r in results if r.stats.error]

@@ -206,3 +206,22 @@ def test_distorted_pixels_are_adjusted_undistorted_and_exported_as_observed(surv
     assert max(shifted) == 0.0  # exported as observed, bit for bit
     assert np.nanmedian([t.reprojection_rms_px for t in tps]) < 1.0  # adjusted undistorted
     assert sum(e.aligned for e in sm.camera_estimates()) == len(survey.images)
+
+
+def test_release_freed_memory_hands_fragmented_heap_back():
+    """What finish() does after the global LM: freed heap stays mapped until trimmed."""
+    import resource
+
+    from pv_thermal_matcher.core.smoother import release_freed_memory
+
+    def rss_mb() -> float:
+        with open('/proc/self/statm') as f:
+            return int(f.read().split()[1]) * resource.getpagesize() / 1e6
+
+    chunks = [np.ones(8000) for _ in range(2000)]  # 64 kB each: heap, not mmap
+    keep = chunks[::20]  # pins the heap: freeing the rest cannot shrink it from the top
+    del chunks
+    before = rss_mb()
+    assert release_freed_memory()
+    assert rss_mb() < before - 60.0  # ~120 MB were freed
+    assert len(keep) == 100
