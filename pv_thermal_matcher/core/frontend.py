@@ -525,7 +525,8 @@ class Frontend:
         """
         tol = self._config.matching.offset_tolerance_m
         observations: list[TrackObservation] = []
-        mine = {a: d for a, d in edges.items() if a in accepted or any(a == h for h, _, _ in held)}
+        kept = accepted | {a for a, _, _ in held}
+        mine = {a: d for a, d in edges.items() if a in kept}
         for (a, b), (ties, d_ab) in list(self._held.items()):
             if a not in mine or b not in mine:
                 continue

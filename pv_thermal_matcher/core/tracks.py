@@ -55,11 +55,12 @@ class TrackBook:
                     kind: TieKind) -> list[TrackObservation]:
         """Record a match between two stored images (a pair accepted after both arrived): the
         track of whichever feature has one is extended to the other; same rules as
-        :meth:`link`."""
+        :meth:`link`. Nothing is recorded when either image is unknown (never added, or
+        forgotten): :meth:`link` would add it back."""
+        if stamp_a not in self._by_image or stamp_b not in self._by_image:
+            return []
         if self.track_of(stamp_a, key_a) is None and self.track_of(stamp_b, key_b) is not None:
             return self.link(stamp_b, key_b, uv_b, stamp_a, key_a, uv_a, kind)
-        if stamp_b not in self._by_image:
-            return []
         return self.link(stamp_a, key_a, uv_a, stamp_b, key_b, uv_b, kind)
 
     def track_of(self, stamp_ns: int, key: FeatureKey) -> int | None:
