@@ -105,6 +105,10 @@ matcher_node:
     frontend.matching.offset_predictions: true
     # frontend.matching.plane_sweep_heights_m (list of float; see PipelineConfig)
     frontend.matching.plane_sweep_heights_m: []
+    # frontend.matching.surface_from_neighbours (bool; see PipelineConfig)
+    frontend.matching.surface_from_neighbours: true
+    # frontend.matching.surface_raised_min_m (float; see PipelineConfig)
+    frontend.matching.surface_raised_min_m: 3.0
     # frontend.matching.plane_sweep_pairs (int; see PipelineConfig)
     frontend.matching.plane_sweep_pairs: 6
     # frontend.matching.plane_sweep_margin (float; see PipelineConfig)
@@ -141,6 +145,10 @@ matcher_node:
     frontend.criteria.height_below_ground_max_m: 2.0
     # frontend.criteria.height_above_ground_max_m (float; see PipelineConfig)
     frontend.criteria.height_above_ground_max_m: 5.0
+    # frontend.criteria.pair_below_plane_shift_max_m (float; see PipelineConfig)
+    frontend.criteria.pair_below_plane_shift_max_m: 0.4
+    # frontend.criteria.pair_parallax_max_gap_s (float; see PipelineConfig)
+    frontend.criteria.pair_parallax_max_gap_s: 5.0
     # frontend.criteria.turn_yaw_rate_deg (float; see PipelineConfig)
     frontend.criteria.turn_yaw_rate_deg: 8.0
     # Lowe's ratio for the baseline

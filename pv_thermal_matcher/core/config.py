@@ -131,6 +131,16 @@ class CriteriaConfig:
     # well but land metres above or below the site.
     height_below_ground_max_m: float = 2.0
     height_above_ground_max_m: float = 5.0
+    # The same band for a whole pair, seen through the raw priors: the refined pose above
+    # absorbs a repetition shift (it makes the ties fit the plane), the priors of two images a
+    # few seconds apart do not (their relative error is decimetres). A pair whose ties,
+    # intersected with the two priors, lie below the line plane by more than this parallax
+    # (their median, as a ground shift, m; a module is 1 m) is aligned on a repetition and
+    # rejected whole: a rooftop array predicted at the ground is a module off along the flight
+    # line and intersects metres below the site. Pairs further apart in time than
+    # ``pair_parallax_max_gap_s`` are not judged (GNSS wander). 0 switches it off.
+    pair_below_plane_shift_max_m: float = 0.4
+    pair_parallax_max_gap_s: float = 5.0
     # Strip-end turns: yaw change between consecutive images above this -> slope skipped.
     turn_yaw_rate_deg: float = 8.0
 
@@ -145,6 +155,8 @@ class CriteriaConfig:
         check_range(self, 'coordinate_difference_floor_px', 0.0)
         check_range(self, 'height_below_ground_max_m', 0.0)
         check_range(self, 'height_above_ground_max_m', 0.0)
+        check_range(self, 'pair_below_plane_shift_max_m', 0.0)
+        check_range(self, 'pair_parallax_max_gap_s', 0.0)
         check_range(self, 'turn_yaw_rate_deg', 0.0, 180.0, low_open=True)
 
 
@@ -287,6 +299,13 @@ class MatchConfig:
     # but the rotated utility survey fell from 99.85 % to 92 % and the front end took ~80 % more
     # time (frontend only, seed 0; README, Limits).
     plane_sweep_heights_m: tuple[float, ...] = ()
+    # Without the sweep: the local surface is the image before's tie height (its short-gap
+    # pairs' ties intersected with the raw priors; see CriteriaConfig.pair_parallax_max_gap_s)
+    # less ``feature_height_m`` when that is ``surface_raised_min_m`` or more above the ground:
+    # a flight over a rooftop array predicts the next image at the roof. Panel tops are at
+    # 2.6 m at most; the height of one short-gap pair is good to ~1-3 m (attitude noise).
+    surface_from_neighbours: bool = True
+    surface_raised_min_m: float = 3.0
     plane_sweep_pairs: int = 6
     plane_sweep_margin: float = 0.02
     plane_sweep_radius_px: float = 32.0  # coarse search radius of the sweep (cost ~ radius^2)
@@ -311,10 +330,12 @@ class MatchConfig:
         check_range(self, 'refined_point_gate_px', 0.5, 100.0)
         check_range(self, 'offset_tolerance_m', 0.0, 100.0, low_open=True)
         check_numbers(self, 'plane_sweep_heights_m', -50.0, 200.0, nonempty=False)
+        check_range(self, 'surface_raised_min_m', 0.0)
         check_range(self, 'plane_sweep_pairs', 1, 20)
         check_range(self, 'plane_sweep_margin', 0.0, 1.0)
         check_range(self, 'plane_sweep_radius_px', 1.0, 500.0)
-        check_bool(self, 'chain_offsets', 'offset_predictions', 'turn_loop_closure')
+        check_bool(self, 'chain_offsets', 'offset_predictions', 'turn_loop_closure',
+                   'surface_from_neighbours')
         check_range(self, 'min_line_ties_for_points', 6, 100000)
         check_range(self, 'pair_conflicts_min', 1, 100000)
 

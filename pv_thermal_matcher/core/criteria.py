@@ -231,3 +231,23 @@ def reprojection_ok(pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: Camera
     return reprojection_check(pose_a, refined, intrinsics_a, intrinsics_b, uv_a, uv_b,
                               error_max_px=error_max_px, ground_height_m=ground_height_m,
                               below_m=below_m, above_m=above_m), refined
+
+
+def parallax_below_plane_m(pose_a: CameraPose, pose_b: CameraPose,
+                           intrinsics_a: CameraIntrinsics, intrinsics_b: CameraIntrinsics,
+                           uv_a: np.ndarray, uv_b: np.ndarray, plane_height_m: float
+                           ) -> float | None:
+    """How far below the plane a pair's ties intersect, as the parallax it takes (m, on the
+    ground: baseline x depth below the plane / height of the cameras above the ties; positive
+    below). The median over the ties, with the poses as given (the raw priors: see
+    ``CriteriaConfig.pair_below_plane_shift_max_m``). None: fewer than 6 ties intersect."""
+    x = triangulate(pose_a, pose_b, intrinsics_a, intrinsics_b, uv_a, uv_b)
+    heights = x[np.isfinite(x).all(axis=1), 2]
+    if len(heights) < 6:
+        return None
+    h = float(np.median(heights))
+    baseline = float(np.linalg.norm((pose_b.position_enu_m - pose_a.position_enu_m)[:2]))
+    above = 0.5 * (pose_a.position_enu_m[2] + pose_b.position_enu_m[2]) - h
+    if not above > 0.0:
+        return None
+    return baseline * (plane_height_m - h) / above

@@ -69,6 +69,9 @@ class _Stored:
     lines: LineFeatures
     strip_id: int
     turn: bool
+    # Median height (ENU up, m) of its accepted ties intersected with the raw priors of its
+    # short-gap pairs; None when it has none (see ``Frontend._surface_height``).
+    tie_height_m: float | None = None
 
 
 @dataclass(frozen=True)
@@ -85,6 +88,36 @@ class _Ties:
 
     def drop(self) -> _Ties:
         return _Ties([], [], self.uv_a[:0], self.uv_b[:0], [], self.h_ab)
+
+
+@dataclass
+class _Pass:
+    """One matching pass of a new image (``Frontend._match_neighbours``)."""
+
+    pair_ties: list  # (stored image, _Ties, NeighbourStats) per chosen neighbour
+    measured: list  # (pair index, family, offset of b) of the accepted pairs
+    edges: dict  # stored stamp -> offset of b minus a's (EN m), this image
+    held: list  # (stored stamp, ties, offset difference) of the held turn pairs
+    offset_b: Offset | None
+
+    def tie_count(self) -> int:
+        return sum(len(ties.keys_b) for _, ties, _ in self.pair_ties)
+
+
+_COUNTERS = ('candidate_matches', 'rejected_length', 'rejected_slope',
+             'rejected_coordinate_difference', 'rejected_reprojection')
+
+
+def _counters(stats: FrameStats) -> tuple:
+    """The counts a matching pass adds to (to undo a pass that is not kept)."""
+    return tuple(getattr(stats, n) for n in _COUNTERS), list(stats.neighbours)
+
+
+def _restore(stats: FrameStats, counts: tuple) -> None:
+    values, neighbours = counts
+    for name, value in zip(_COUNTERS, values):
+        setattr(stats, name, value)
+    stats.neighbours[:] = neighbours
 
 
 def _nearest_in_time(choices: list, stamp_ns: int) -> list:
@@ -231,7 +264,53 @@ class Frontend:
             # (the adjacent strip, minutes apart) are predicted with.
             choices = _nearest_in_time(choices, new.stamp_ns)
         surface_m = self._surface_height(new, choices, pose_b, refined, ground_height_m, stats)
-        offset_b = self._start_offset() if chain else None
+        start = self._start_offset() if chain else None
+        before = _counters(stats)
+        match = self._match_neighbours(new, choices, pose_b, refined, ground_height_m, surface_m,
+                                       start, stats)
+        own = self._own_surface(new, match.pair_ties, surface_m, ground_height_m) if chain \
+            else None
+        if own is not None:
+            # Flown onto or off a rooftop array: match again on the surface the ties found and
+            # keep the pass with more ties.
+            first, first_counts = match, _counters(stats)
+            _restore(stats, before)
+            match = self._match_neighbours(new, choices, pose_b, refined, ground_height_m, own,
+                                           start, stats)
+            if match.tie_count() < first.tie_count():
+                match = first
+                _restore(stats, first_counts)
+        pair_ties, held, edges = match.pair_ties, match.held, match.edges
+        if chain:
+            t0 = self._clock()
+            self._settle_offsets(new.stamp_ns, match.offset_b, match.measured, pair_ties, stats)
+            stats.time_criteria_ms += self._ms(t0)
+        if cfg.mode != 'sift_baseline' and cfg.criteria.use_coordinate_difference:
+            t0 = self._clock()
+            pair_ties = self._consistent_pairs(pair_ties, stats)
+            stats.time_criteria_ms += self._ms(t0)
+        observations: list[TrackObservation] = []
+        for old, ties, _ in pair_ties:
+            for ka, kb, ua, ub, kind in zip(ties.keys_a, ties.keys_b, ties.uv_a, ties.uv_b,
+                                            ties.kinds):
+                observations.extend(self._tracks.link(old.stamp_ns, ka, tuple(ua), new.stamp_ns,
+                                                      kb, tuple(ub), kind))
+        if chain:
+            accepted = {old.stamp_ns for old, ties, _ in pair_ties if ties.keys_b}
+            observations.extend(self._close_loops(new.stamp_ns, edges, accepted, held))
+        new.tie_height_m = self._tie_height(new, pair_ties)
+        self._window[new.stamp_ns] = new
+        self._evict()
+        return observations
+
+    def _match_neighbours(self, new: _Stored, choices: list, pose_b: CameraPose,
+                          refined: Mapping[int, CameraPose], ground_height_m: float,
+                          surface_m: float, start: Offset | None, stats: FrameStats) -> _Pass:
+        """One matching pass of the new image against its chosen neighbours on the local
+        surface ``surface_m``; ``start``: its offset guess (None: no offset chain)."""
+        cfg = self._config
+        chain = start is not None
+        offset_b = None if start is None else Offset(start.en_m.copy(), start.family)
         measured: list[tuple[int, int, np.ndarray]] = []  # (pair index, family, offset of b)
         pair_ties: list[tuple[_Stored, _Ties, NeighbourStats]] = []
         edges: dict[int, np.ndarray] = {}  # stored stamp -> offset of b minus a's, this image
@@ -268,26 +347,7 @@ class Frontend:
                 ties = self._pair(old, new, pose_a, pose_b, ground_height_m, surface_m, stats,
                                   nstats)
             pair_ties.append((old, ties, nstats))
-        if chain:
-            t0 = self._clock()
-            self._settle_offsets(new.stamp_ns, offset_b, measured, pair_ties, stats)
-            stats.time_criteria_ms += self._ms(t0)
-        if cfg.mode != 'sift_baseline' and cfg.criteria.use_coordinate_difference:
-            t0 = self._clock()
-            pair_ties = self._consistent_pairs(pair_ties, stats)
-            stats.time_criteria_ms += self._ms(t0)
-        observations: list[TrackObservation] = []
-        for old, ties, _ in pair_ties:
-            for ka, kb, ua, ub, kind in zip(ties.keys_a, ties.keys_b, ties.uv_a, ties.uv_b,
-                                            ties.kinds):
-                observations.extend(self._tracks.link(old.stamp_ns, ka, tuple(ua), new.stamp_ns,
-                                                      kb, tuple(ub), kind))
-        if chain:
-            accepted = {old.stamp_ns for old, ties, _ in pair_ties if ties.keys_b}
-            observations.extend(self._close_loops(new.stamp_ns, edges, accepted, held))
-        self._window[new.stamp_ns] = new
-        self._evict()
-        return observations
+        return _Pass(pair_ties, measured, edges, held, offset_b)
 
     def _evict(self) -> None:
         """Forget the oldest images beyond ``window_images``, except those of the previous
@@ -308,8 +368,10 @@ class Frontend:
         the coarse alignment of its nearest-in-time pairs is clearly better with the plane
         higher (rooftop arrays; see ``MatchConfig.plane_sweep_heights_m``)."""
         mc = self._config.matching
-        if self._config.mode == 'sift_baseline' or not mc.plane_sweep_heights_m or not choices:
+        if self._config.mode == 'sift_baseline' or not choices:
             return ground_height_m
+        if not mc.plane_sweep_heights_m:
+            return self._neighbour_surface(new, ground_height_m)
         t0 = self._clock()
         near = [self._window[c.stamp_ns]
                 for c in _nearest_in_time(choices, new.stamp_ns)[:mc.plane_sweep_pairs]]
@@ -475,6 +537,10 @@ class Frontend:
             [('p', int(j)) for j in pp[:, 1]]
         kinds = [TieKind.LINE_START if e == 0 else TieKind.LINE_END for e in end] + \
             [TieKind.POINT] * len(pp)
+        if self._below_plane(old, new, uv_a[keep], uv_b[keep], ground_height_m):
+            stats.rejected_reprojection += int(keep.sum())
+            nstats.matched = False
+            keep[:] = False
         idx = np.nonzero(keep)[0]
         nstats.accepted_line_matches = int(len(np.unique(li[keep[:len(li)]])))
         nstats.accepted_point_matches = int(keep[len(li):].sum())
@@ -482,6 +548,77 @@ class Frontend:
         held = hold and not nstats.matched and len(idx) > 0
         return _Ties([keys_a[i] for i in idx], [keys_b[i] for i in idx], uv_a[idx], uv_b[idx],
                      [kinds[i] for i in idx], m.h_ab, held)
+
+    def _short_gap(self, old: _Stored, new: _Stored) -> bool:
+        """Are the two images close enough in time for their raw priors' relative error to be
+        decimetres (``CriteriaConfig.pair_parallax_max_gap_s``)?"""
+        gap_s = self._config.criteria.pair_parallax_max_gap_s
+        return abs(new.stamp_ns - old.stamp_ns) <= gap_s * 1e9
+
+    def _below_plane(self, old: _Stored, new: _Stored, uv_a: np.ndarray, uv_b: np.ndarray,
+                     ground_height_m: float) -> bool:
+        """Is the pair aligned on a repetition that its ties, intersected with the raw priors,
+        put below the ground (``CriteriaConfig.pair_below_plane_shift_max_m``)?"""
+        cc = self._config.criteria
+        if not (cc.use_reprojection and cc.pair_below_plane_shift_max_m > 0.0) or \
+                not self._short_gap(old, new):
+            return False
+        below = crit.parallax_below_plane_m(old.prior.pose, new.prior.pose, old.intrinsics,
+                                            new.intrinsics, uv_a, uv_b, ground_height_m)
+        return below is not None and below > cc.pair_below_plane_shift_max_m
+
+    def _tie_height(self, new: _Stored, pair_ties: list) -> float | None:
+        """The new image's tie height: per accepted short-gap pair the median height of its
+        ties intersected with the two raw priors, then the median of those weighted by the
+        squared baseline (the height's error falls with the baseline)."""
+        heights, weights = [], []
+        for old, ties, _ in pair_ties:
+            if len(ties.keys_b) < 6 or not self._short_gap(old, new):
+                continue
+            x = crit.triangulate(old.prior.pose, new.prior.pose, old.intrinsics, new.intrinsics,
+                                 ties.uv_a, ties.uv_b)
+            z = x[np.isfinite(x).all(axis=1), 2]
+            base = np.linalg.norm((new.prior.pose.position_enu_m
+                                   - old.prior.pose.position_enu_m)[:2])
+            if len(z) >= 6 and base > 0.0:
+                heights.append(float(np.median(z)))
+                weights.append(float(base) ** 2)
+        if not heights:
+            return None
+        order = np.argsort(heights)
+        cum = np.cumsum(np.asarray(weights)[order])
+        return heights[int(order[np.searchsorted(cum, 0.5 * cum[-1])])]
+
+    def _own_surface(self, new: _Stored, pair_ties: list, surface_m: float,
+                     ground_height_m: float) -> float | None:
+        """The local surface the new image's own ties found, when it differs from the one it
+        was matched on by ``surface_raised_min_m`` or more (it flew onto or off a rooftop
+        array); else None."""
+        mc = self._config.matching
+        if not mc.surface_from_neighbours or mc.plane_sweep_heights_m:
+            return None
+        height = self._tie_height(new, pair_ties)
+        if height is None:
+            return None
+        own = height - mc.feature_height_m
+        if own - ground_height_m < mc.surface_raised_min_m:
+            own = ground_height_m
+        return own if abs(own - surface_m) >= mc.surface_raised_min_m else None
+
+    def _neighbour_surface(self, new: _Stored, ground_height_m: float) -> float:
+        """The local surface of a new image from the image before it: its tie height less the
+        features' height when that stands ``surface_raised_min_m`` or more above the ground (a
+        rooftop array the flight is over), else the ground (``MatchConfig.surface_from_
+        neighbours``)."""
+        mc = self._config.matching
+        if not mc.surface_from_neighbours or not self._window:
+            return ground_height_m
+        last = self._window[next(reversed(self._window))]
+        if last.tie_height_m is None or not self._short_gap(last, new):
+            return ground_height_m
+        surface = last.tie_height_m - mc.feature_height_m
+        return surface if surface - ground_height_m >= mc.surface_raised_min_m else \
+            ground_height_m
 
     def _line_criteria(self, old: _Stored, new: _Stored, m: PairMatches,
                        stats: FrameStats) -> np.ndarray:

@@ -129,28 +129,37 @@ def test_striped_all_pv_and_no_pv_images_do_not_raise(survey):
     assert out.stats.time_total_ms >= 0.0
 
 
-def test_plane_sweep_matches_a_rooftop_array_the_ground_plane_aliases():
+def test_a_rooftop_array_the_ground_plane_aliases_is_matched_on_its_own_surface():
     """Images 3-9 of this survey look at a rooftop array 6.5 m up: predicted at the ground the
-    alignment lands a module off (most pairs wrong); the sweep finds the raised plane."""
+    alignment lands a module off (most pairs wrong). By default the pairs that intersect
+    below the ground through the priors are rejected and the images are matched on the
+    surface their ties found; the optional plane sweep finds the raised plane too."""
     import dataclasses
 
     sv = simulate(SurveyConfig(layout='dense', seed=0,
                                flight=FlightConfig(strips=6, images_per_strip=165)))
     frames = [sv.frame(i).as_frame() for i in range(3, 10)]
     ground = float(sv.prior(0).pose.position_enu_m[2] - 40.0)  # the pipeline's start
-    precision = {}
-    for heights in ((), (2.5, 5.0, 7.5, 10.0)):
-        base = FrontendConfig()
-        config = dataclasses.replace(base, matching=dataclasses.replace(
-            base.matching, plane_sweep_heights_m=heights))
+    base = FrontendConfig()
+    configs = {
+        'ground plane': dataclasses.replace(
+            base, criteria=dataclasses.replace(base.criteria, pair_below_plane_shift_max_m=0.0),
+            matching=dataclasses.replace(base.matching, surface_from_neighbours=False)),
+        'default': base,
+        'sweep': dataclasses.replace(base, matching=dataclasses.replace(
+            base.matching, plane_sweep_heights_m=(2.5, 5.0, 7.5, 10.0)))}
+    precision, pairs = {}, {}
+    for name, config in configs.items():
         frontend = Frontend(config)
         obs = [o for f in frames for o in frontend.process(f, ground_height_m=ground).observations]
         metrics = tie_point_metrics(sv.truth, [TieRow(o.track_id, o.stamp_ns, o.u_px, o.v_px)
                                                for o in obs])
         assert metrics['pairs_on_elevated_structures'] > 0.5 * metrics['pairs']
-        precision[heights] = metrics['pair_precision']
-    assert precision[(2.5, 5.0, 7.5, 10.0)] > 0.98
-    assert precision[()] < 0.5
+        precision[name], pairs[name] = metrics['pair_precision'], metrics['pairs']
+    # Measured: 23.7 % of 7481 pairs; 99.65 % of 6292; 99.63 % of 6299.
+    assert precision['ground plane'] < 0.5
+    assert precision['default'] > 0.98 and precision['sweep'] > 0.98
+    assert pairs['default'] > 0.8 * pairs['ground plane']  # matched right, not just dropped
 
 
 def test_a_held_turn_pair_is_accepted_when_a_later_image_closes_the_loop():
