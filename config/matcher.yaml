@@ -9,6 +9,8 @@ matcher_node:
     frontend.blocks.block_size_px: 100
     # paper: mean B <= 64 -> PV (ironbow-like RGB palettes)
     frontend.blocks.blue_threshold: 64.0
+    # frontend.blocks.hot_green_min (float; see PipelineConfig)
+    frontend.blocks.hot_green_min: 128.0
     # frontend.blocks.mono_rule (str; see PipelineConfig)
     frontend.blocks.mono_rule: 'otsu'
     # native units, only for mono_rule='fixed' (e.g. deg C)

@@ -6,6 +6,13 @@ mono8 / mono16 / 32FC1 (radiometric) input the equivalent rule is on intensity: 
 the split either from the image's own histogram (Otsu, unit- and palette-free) or a fixed value in
 the native unit (deg C for 32FC1).
 
+Palette saturation: the camera scales its palette to each image's own range, so where panels
+are few and the hottest thing in view they render pale yellow to white, where blue is high
+again (measured: a utility image with one row in view had panel pixels at blue 152 median and
+not one PV block). A pixel at the palette's hot end (green >= ``hot_green_min``: ironbow's green
+only rises from orange on) is a panel pixel too, and a block that such pixels fill to half or
+more is PV: the paper's rule stays, saturated panels are added to it.
+
 Utility-scale rows leave many blocks only partly covered by panels; with the block rule alone such
 a block goes to the point side and its panel edges are lost to the line matcher. Each block's
 panel-pixel fraction is therefore measured too: partly covered background blocks feed the line
@@ -104,7 +111,7 @@ def panel_pixels(image: np.ndarray, encoding: str, gray: np.ndarray,
     """Per-pixel panel mask (H, W) bool: the block rule applied to single pixels."""
     if encoding in ('rgb8', 'bgr8'):
         blue = image[:, :, 2] if encoding == 'rgb8' else image[:, :, 0]
-        return blue <= config.blue_threshold
+        return (blue <= config.blue_threshold) | (image[:, :, 1] >= config.hot_green_min)
     if config.mono_rule == 'fixed':
         values = image.astype(np.float32)
         return np.isfinite(values) & (values >= config.mono_threshold)
@@ -118,9 +125,10 @@ def classify_blocks(image: np.ndarray, encoding: str, gray: np.ndarray | None = 
                     config: BlockConfig = BlockConfig()) -> BlockMap:
     """Classify the blocks of one image (paper 2.1) and build the extractors' masks.
 
-    The paper's rule decides PV from the block mean (mean B <= blue_threshold for RGB; for mono
-    input the block's mean panel-pixel fraction >= 0.5, the intensity equivalent). Edge blocks
-    smaller than a full block are classified like the others.
+    The paper's rule decides PV from the block mean (mean B <= blue_threshold for RGB, or half
+    the block at the palette's hot end; for mono input the block's mean panel-pixel fraction
+    >= 0.5, the intensity equivalent). Edge blocks smaller than a full block are classified
+    like the others.
     """
     check_image(image, encoding)
     if gray is None:
@@ -129,6 +137,8 @@ def classify_blocks(image: np.ndarray, encoding: str, gray: np.ndarray | None = 
     b = config.block_size_px
     rows, cols = -(-h // b), -(-w // b)
     panel = panel_pixels(image, encoding, gray, config).astype(np.float32)
+    rgb = encoding in ('rgb8', 'bgr8')
+    hot = (image[:, :, 1] >= config.hot_green_min).astype(np.float32) if rgb else None
     pv = np.zeros((rows, cols), bool)
     fraction = np.zeros((rows, cols))
     line_mask = np.zeros((h, w), np.uint8)
@@ -137,9 +147,10 @@ def classify_blocks(image: np.ndarray, encoding: str, gray: np.ndarray | None = 
         for c in range(cols):
             sl = (slice(r * b, min(h, (r + 1) * b)), slice(c * b, min(w, (c + 1) * b)))
             fraction[r, c] = float(panel[sl].mean())
-            if encoding in ('rgb8', 'bgr8'):
+            if rgb:
                 ch = 2 if encoding == 'rgb8' else 0
-                pv[r, c] = float(image[sl + (ch,)].mean()) <= config.blue_threshold
+                pv[r, c] = float(image[sl + (ch,)].mean()) <= config.blue_threshold or \
+                    float(hot[sl].mean()) >= 0.5
             else:
                 pv[r, c] = fraction[r, c] >= 0.5
             if pv[r, c] or fraction[r, c] >= config.mixed_fraction_min:

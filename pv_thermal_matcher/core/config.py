@@ -70,6 +70,10 @@ class BlockConfig:
 
     block_size_px: int = 100  # paper: 100 x 100 px blocks
     blue_threshold: float = 64.0  # paper: mean B <= 64 -> PV (ironbow-like RGB palettes)
+    # Palette saturation (blocks.py): a pixel with green at or above this is at the palette's
+    # hot end (pale yellow to white: panels where they are the hottest thing in view) and a
+    # panel pixel too; 256 switches it off (the paper's blue rule alone).
+    hot_green_min: float = 128.0
     # Mono / radiometric input (mono8, mono16, 32FC1): the equivalent rule on intensity. 'otsu'
     # splits the image's own intensity histogram (palette- and unit-free); 'fixed' uses
     # mono_threshold in the image's native unit (DN, or deg C for 32FC1): warmer -> PV.
@@ -91,6 +95,7 @@ class BlockConfig:
     def __post_init__(self) -> None:
         check_range(self, 'block_size_px', 8, 4096)
         check_range(self, 'blue_threshold', 0, 255)
+        check_range(self, 'hot_green_min', 0, 256)
         check_choice(self, 'mono_rule', ('otsu', 'fixed'))
         check_range(self, 'mono_threshold')
         check_range(self, 'mixed_fraction_min', 0.0, 0.5)

@@ -23,6 +23,18 @@ def test_blue_rule_marks_hot_half_as_pv():
     assert blocks.pv_blocks == 12 and blocks.background_blocks == 12
 
 
+def test_panels_saturated_to_white_are_pv_too():
+    """Auto-ranged palette, panels the hottest in view: pale yellow to white, blue high again."""
+    rgb = np.empty((400, 600, 3), np.uint8)
+    rgb[:, :300] = (255, 240, 200)  # saturated panels
+    rgb[:, 300:] = (120, 30, 140)  # purple ground
+    rgb[150:170, :300] = (230, 150, 20)  # a module gap, orange: the blue rule's panel pixels
+    assert classify_blocks(rgb, 'rgb8').pv[:, :3].all()
+    assert not classify_blocks(rgb, 'rgb8').pv[:, 3:].any()
+    paper_only = classify_blocks(rgb, 'rgb8', config=BlockConfig(hot_green_min=256))
+    assert paper_only.pv_blocks == 0
+
+
 def test_bgr_and_mono_rules_agree_with_rgb():
     gray = _half_hot()
     rgb = ironbow_like(gray)
