@@ -551,9 +551,10 @@ class Frontend:
 
     def _short_gap(self, old: _Stored, new: _Stored) -> bool:
         """Are the two images close enough in time for their raw priors' relative error to be
-        decimetres (``CriteriaConfig.pair_parallax_max_gap_s``)?"""
+        decimetres (``CriteriaConfig.pair_parallax_max_gap_s``)? Never with a strip-end turn
+        image: its attitude prior is the worst of the flight."""
         gap_s = self._config.criteria.pair_parallax_max_gap_s
-        return abs(new.stamp_ns - old.stamp_ns) <= gap_s * 1e9
+        return abs(new.stamp_ns - old.stamp_ns) <= gap_s * 1e9 and not (old.turn or new.turn)
 
     def _below_plane(self, old: _Stored, new: _Stored, uv_a: np.ndarray, uv_b: np.ndarray,
                      ground_height_m: float) -> bool:
