@@ -61,6 +61,9 @@ def survey_config(name: str, seed: int, flight: FlightConfig) -> SurveyConfig:
         # Utility-scale spacing, rows rotated 35 deg against the (north-south) flight lines.
         return SurveyConfig(layout='utility', seed=seed, flight=flight,
                             scene=scene_preset('utility', row_azimuth_deg=215.0))
+    if name == 'rooftop':
+        # Mostly buildings carrying dense rooftop arrays (the simulator's third layout).
+        return SurveyConfig(layout='rooftop', seed=seed, flight=flight)
     msg = f'unknown survey {name!r}'
     raise SystemExit(msg)
 

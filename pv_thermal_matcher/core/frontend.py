@@ -4,7 +4,9 @@ Composition of the stages, in the paper's order (figure 2): block classification
 on PV blocks and point features on background blocks, neighbour selection by footprint overlap
 (coverage criterion), prior-guided pair matching, the line criteria (length, slope, coordinate
 difference), the endpoint cut, the reprojection criterion with a pose refined from the pair's
-line ties, points matched again through that pose on the ground plane (height-aware), the
+line ties, points matched again through that pose on the ground plane (height-aware), the pair's
+height through the raw priors (a pair below the ground is aligned on a repetition; the image's
+tie height is the local surface its successor is matched on: rooftop arrays), the
 cross-pair consistency check (a pair aligned on a repetition shift contradicts the image's other
 pairs), and tracks.
 
@@ -70,7 +72,7 @@ class _Stored:
     strip_id: int
     turn: bool
     # Median height (ENU up, m) of its accepted ties intersected with the raw priors of its
-    # short-gap pairs; None when it has none (see ``Frontend._surface_height``).
+    # short-gap pairs; None when it has none (see ``Frontend._neighbour_surface``).
     tie_height_m: float | None = None
 
 
@@ -311,7 +313,7 @@ class Frontend:
         cfg = self._config
         chain = start is not None
         offset_b = None if start is None else Offset(start.en_m.copy(), start.family)
-        measured: list[tuple[int, int, np.ndarray]] = []  # (pair index, family, offset of b)
+        measured: list[tuple[int, int, np.ndarray]] = []  # see _Pass.measured
         pair_ties: list[tuple[_Stored, _Ties, NeighbourStats]] = []
         edges: dict[int, np.ndarray] = {}  # stored stamp -> offset of b minus a's, this image
         held: list[tuple[int, _Ties, np.ndarray]] = []  # (stored stamp, ties, offset difference)
@@ -364,9 +366,10 @@ class Frontend:
     def _surface_height(self, new: _Stored, choices: list, pose_b: CameraPose,
                         refined: Mapping[int, CameraPose], ground_height_m: float,
                         stats: FrameStats) -> float:
-        """The local ground (ENU up, m) of the new image's line plane: the mean ground unless
-        the coarse alignment of its nearest-in-time pairs is clearly better with the plane
-        higher (rooftop arrays; see ``MatchConfig.plane_sweep_heights_m``)."""
+        """The local ground (ENU up, m) of the new image's line plane: with the plane sweep,
+        the mean ground unless the coarse alignment of its nearest-in-time pairs is clearly
+        better with the plane higher (see ``MatchConfig.plane_sweep_heights_m``); otherwise the
+        surface of the image before it (``_neighbour_surface``; rooftop arrays)."""
         mc = self._config.matching
         if self._config.mode == 'sift_baseline' or not choices:
             return ground_height_m
