@@ -145,6 +145,9 @@ class Frontend:
         self._held: dict[tuple[int, int], tuple[_Ties, np.ndarray]] = {}
         self.held_pairs_confirmed = 0  # held turn pairs a later image's loop accepted
         self.held_pairs_expired = 0  # held turn pairs forgotten unconfirmed (their ties dropped)
+        # The local surface (ENU up, m) the last image was matched on: above the ground passed
+        # in when it was over a rooftop array (``_neighbour_surface``); None before the first.
+        self.last_surface_m: float | None = None
 
     def _ms(self, t0: float) -> float:
         return (self._clock() - t0) * 1e3
@@ -282,6 +285,9 @@ class Frontend:
             if match.tie_count() < first.tie_count():
                 match = first
                 _restore(stats, first_counts)
+            else:
+                surface_m = own
+        self.last_surface_m = surface_m
         pair_ties, held, edges = match.pair_ties, match.held, match.edges
         if chain:
             t0 = self._clock()

@@ -146,9 +146,21 @@ class Pipeline:
         if h is None or self._ground_height_m is None:
             return
         step = cfg.ground_height_update_weight * (h - self._ground_height_m)
+        # Nothing stands below the ground: the first images may lower it freely, but raise it
+        # only at the bounded rate, and not at all while the image in view is matched on a
+        # raised surface (a rooftop array: its ties say nothing of the ground). A flight that
+        # starts over a roof otherwise lifted the ground to the roof, and the ground images
+        # after it then intersected below that ground and were rejected (six images of the
+        # dense 1000-image survey not aligned).
+        raised = self.frontend.last_surface_m is not None and \
+            self.frontend.last_surface_m > self._ground_height_m
+        if raised:
+            step = min(step, 0.0)
         if self._ground_updates >= cfg.ground_height_free_images:
             step = float(np.clip(step, -cfg.ground_height_max_step_m,
                                  cfg.ground_height_max_step_m))
+        else:
+            step = min(step, cfg.ground_height_max_step_m)
         self._ground_height_m += step
         self._ground_updates += 1
 
