@@ -127,3 +127,20 @@ def test_pipeline_config_flattens_to_parameter_names_and_back():
     assert cfg.smoother.window_images == 2 and cfg.flight_height_m == 60.0
     with pytest.raises(ConfigError, match='flight_height_m'):
         PipelineConfig(flight_height_m=-1.0)
+
+
+def test_a_flight_that_starts_over_a_rooftop_array_keeps_the_ground_at_the_ground():
+    """Images 0-12 of the dense benchmark survey (seed 0) look at a rooftop array 6.5 m up. Its
+    ties must not lift the ground estimate, or the ground images after it would intersect below
+    that ground and be rejected (six images of that survey were not aligned)."""
+    sv = simulate(SurveyConfig(layout='dense', seed=0,
+                               flight=FlightConfig(strips=6, images_per_strip=165)))
+    pipe = Pipeline()
+    heights, own = [], []
+    for i in range(20):
+        result = pipe.process(sv.frame(i).as_frame())
+        heights.append(pipe.ground_height_m)
+        own.append(result.stats.tie_observations)
+    start = float(sv.prior(0).pose.position_enu_m[2] - PipelineConfig().flight_height_m)
+    assert max(heights) - start < 1.0  # the roof stands 6.5 m up
+    assert all(n > 0 for n in own[14:20])  # the ground images after the roof are tied
