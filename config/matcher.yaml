@@ -11,6 +11,8 @@ matcher_node:
     frontend.blocks.blue_threshold: 64.0
     # frontend.blocks.hot_green_min (float; see PipelineConfig)
     frontend.blocks.hot_green_min: 128.0
+    # frontend.blocks.lineless_lines_per_pv_block (float; see PipelineConfig)
+    frontend.blocks.lineless_lines_per_pv_block: 3.0
     # frontend.blocks.mono_rule (str; see PipelineConfig)
     frontend.blocks.mono_rule: 'otsu'
     # native units, only for mono_rule='fixed' (e.g. deg C)

@@ -74,6 +74,11 @@ class BlockConfig:
     # hot end (pale yellow to white: panels where they are the hottest thing in view) and a
     # panel pixel too; 256 switches it off (the paper's blue rule alone).
     hot_green_min: float = 128.0
+    # An image whose PV blocks hold fewer straight segments than this on average has no panels
+    # in view: the auto-ranged palette renders warm soil orange, which the blue rule calls PV
+    # (a 3758-image survey had runs of such images with 17-32 "PV" blocks, 1-27 lines, almost
+    # no SIFT points, not aligned). Its points are then taken from every block. 0: off.
+    lineless_lines_per_pv_block: float = 3.0
     # Mono / radiometric input (mono8, mono16, 32FC1): the equivalent rule on intensity. 'otsu'
     # splits the image's own intensity histogram (palette- and unit-free); 'fixed' uses
     # mono_threshold in the image's native unit (DN, or deg C for 32FC1): warmer -> PV.
@@ -96,6 +101,7 @@ class BlockConfig:
         check_range(self, 'block_size_px', 8, 4096)
         check_range(self, 'blue_threshold', 0, 255)
         check_range(self, 'hot_green_min', 0, 256)
+        check_range(self, 'lineless_lines_per_pv_block', 0.0, 1000.0)
         check_choice(self, 'mono_rule', ('otsu', 'fixed'))
         check_range(self, 'mono_threshold')
         check_range(self, 'mixed_fraction_min', 0.0, 0.5)

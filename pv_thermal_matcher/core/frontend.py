@@ -219,7 +219,11 @@ class Frontend:
         lines = detect_lines(gray, blocks.line_mask, cfg.lines)
         stats.time_lines_ms = self._ms(t0)
         t0 = self._clock()
-        points = detect_points(gray, blocks.point_mask, cfg.points)
+        point_mask = blocks.point_mask
+        if blocks.pv_blocks and len(lines) < cfg.blocks.lineless_lines_per_pv_block * \
+                blocks.pv_blocks:
+            point_mask = None  # no panels in view, whatever the palette says: points everywhere
+        points = detect_points(gray, point_mask, cfg.points)
         stats.time_points_ms = self._ms(t0)
         stats.lines_detected, stats.points_detected = len(lines), len(points)
         return gray, points, lines

@@ -217,3 +217,24 @@ def test_neighbour_config_names_a_bad_window_field(field, value):
     from pv_thermal_matcher.core.config import ConfigError
     with pytest.raises(ConfigError, match=f'NeighbourConfig.{field}'):
         NeighbourConfig(**{field: value})
+
+
+def test_an_image_without_panels_takes_its_points_from_every_block(survey):
+    """Warm soil that the auto-ranged palette renders orange passes the blue rule as PV, but
+    has no straight edges: its points come from every block, not from none."""
+    import dataclasses
+
+    from synthetic_scenes import ironbow_like, textured
+
+    sv, frames = survey
+    soil = ironbow_like((150 + 0.4 * textured(seed=3).astype(np.float32)).astype(np.uint8))
+    frame = dataclasses.replace(frames[0], image=soil, encoding='rgb8')
+    base = FrontendConfig()
+    found = {}
+    for lines_min in (0.0, 3.0):
+        config = dataclasses.replace(base, blocks=dataclasses.replace(
+            base.blocks, lineless_lines_per_pv_block=lines_min))
+        stats = Frontend(config).process(frame, ground_height_m=sv.mean_ground_height_m).stats
+        assert stats.pv_blocks > 30 and stats.lines_detected < 3 * stats.pv_blocks
+        found[lines_min] = stats.points_detected
+    assert found[0.0] < 20 < found[3.0]  # measured: 0 and 1500 (max_points)
