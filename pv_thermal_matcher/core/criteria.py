@@ -233,21 +233,24 @@ def reprojection_ok(pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: Camera
                               below_m=below_m, above_m=above_m), refined
 
 
-def parallax_below_plane_m(pose_a: CameraPose, pose_b: CameraPose,
-                           intrinsics_a: CameraIntrinsics, intrinsics_b: CameraIntrinsics,
-                           uv_a: np.ndarray, uv_b: np.ndarray, plane_height_m: float
-                           ) -> float | None:
-    """How far below the plane a pair's ties intersect, as the parallax it takes (m, on the
-    ground: baseline x depth below the plane / height of the cameras above the ties; positive
-    below). The median over the ties, with the poses as given (the raw priors: see
-    ``CriteriaConfig.pair_below_plane_shift_max_m``). None: fewer than 6 ties intersect."""
+def raw_tie_height_m(pose_a: CameraPose, pose_b: CameraPose, intrinsics_a: CameraIntrinsics,
+                     intrinsics_b: CameraIntrinsics, uv_a: np.ndarray, uv_b: np.ndarray
+                     ) -> float | None:
+    """Median height (ENU up, m) of a pair's ties intersected with the poses as given (the raw
+    priors: see ``CriteriaConfig.pair_below_plane_shift_max_m``). None: fewer than 6 ties
+    intersect."""
     x = triangulate(pose_a, pose_b, intrinsics_a, intrinsics_b, uv_a, uv_b)
     heights = x[np.isfinite(x).all(axis=1), 2]
-    if len(heights) < 6:
-        return None
-    h = float(np.median(heights))
+    return float(np.median(heights)) if len(heights) >= 6 else None
+
+
+def parallax_below_plane_m(pose_a: CameraPose, pose_b: CameraPose, tie_height_m: float,
+                           plane_height_m: float) -> float | None:
+    """How far below the plane ties at ``tie_height_m`` (``raw_tie_height_m``) lie, as the
+    parallax it takes (m, on the ground: baseline x depth below the plane / height of the
+    cameras above the ties; positive below). None when the cameras are not above the ties."""
     baseline = float(np.linalg.norm((pose_b.position_enu_m - pose_a.position_enu_m)[:2]))
-    above = 0.5 * (pose_a.position_enu_m[2] + pose_b.position_enu_m[2]) - h
+    above = 0.5 * (pose_a.position_enu_m[2] + pose_b.position_enu_m[2]) - tie_height_m
     if not above > 0.0:
         return None
-    return baseline * (plane_height_m - h) / above
+    return baseline * (plane_height_m - tie_height_m) / above

@@ -87,6 +87,8 @@ class _Ties:
     kinds: list
     h_ab: np.ndarray | None = None  # the pair's refined mapping (None: SIFT baseline)
     held: bool = False  # a turn pair aligned by a margin only a closed loop can confirm
+    # Median height of the ties through the raw priors (short-gap pairs only, else None).
+    raw_height_m: float | None = None
 
     def drop(self) -> _Ties:
         return _Ties([], [], self.uv_a[:0], self.uv_b[:0], [], self.h_ab)
@@ -550,7 +552,10 @@ class Frontend:
             [('p', int(j)) for j in pp[:, 1]]
         kinds = [TieKind.LINE_START if e == 0 else TieKind.LINE_END for e in end] + \
             [TieKind.POINT] * len(pp)
-        if self._below_plane(old, new, uv_a[keep], uv_b[keep], ground_height_m):
+        raw_height = crit.raw_tie_height_m(old.prior.pose, new.prior.pose, old.intrinsics,
+                                           new.intrinsics, uv_a[keep], uv_b[keep]) \
+            if self._short_gap(old, new) else None
+        if self._below_plane(old, new, raw_height, ground_height_m):
             stats.rejected_reprojection += int(keep.sum())
             nstats.matched = False
             keep[:] = False
@@ -560,7 +565,7 @@ class Frontend:
         stats.time_criteria_ms += self._ms(t0)
         held = hold and not nstats.matched and len(idx) > 0
         return _Ties([keys_a[i] for i in idx], [keys_b[i] for i in idx], uv_a[idx], uv_b[idx],
-                     [kinds[i] for i in idx], m.h_ab, held)
+                     [kinds[i] for i in idx], m.h_ab, held, raw_height)
 
     def _short_gap(self, old: _Stored, new: _Stored) -> bool:
         """Are the two images close enough in time for their raw priors' relative error to be
@@ -569,16 +574,17 @@ class Frontend:
         gap_s = self._config.criteria.pair_parallax_max_gap_s
         return abs(new.stamp_ns - old.stamp_ns) <= gap_s * 1e9 and not (old.turn or new.turn)
 
-    def _below_plane(self, old: _Stored, new: _Stored, uv_a: np.ndarray, uv_b: np.ndarray,
+    def _below_plane(self, old: _Stored, new: _Stored, raw_height_m: float | None,
                      ground_height_m: float) -> bool:
-        """Is the pair aligned on a repetition that its ties, intersected with the raw priors,
-        put below the ground (``CriteriaConfig.pair_below_plane_shift_max_m``)?"""
+        """Is the pair aligned on a repetition that its ties, intersected with the raw priors
+        (their median height ``raw_height_m``), put below the ground
+        (``CriteriaConfig.pair_below_plane_shift_max_m``)?"""
         cc = self._config.criteria
         if not (cc.use_reprojection and cc.pair_below_plane_shift_max_m > 0.0) or \
-                not self._short_gap(old, new):
+                raw_height_m is None:
             return False
-        below = crit.parallax_below_plane_m(old.prior.pose, new.prior.pose, old.intrinsics,
-                                            new.intrinsics, uv_a, uv_b, ground_height_m)
+        below = crit.parallax_below_plane_m(old.prior.pose, new.prior.pose, raw_height_m,
+                                            ground_height_m)
         return below is not None and below > cc.pair_below_plane_shift_max_m
 
     def _tie_height(self, new: _Stored, pair_ties: list) -> float | None:
@@ -587,15 +593,12 @@ class Frontend:
         squared baseline (the height's error falls with the baseline)."""
         heights, weights = [], []
         for old, ties, _ in pair_ties:
-            if len(ties.keys_b) < 6 or not self._short_gap(old, new):
+            if not ties.keys_b or ties.raw_height_m is None:
                 continue
-            x = crit.triangulate(old.prior.pose, new.prior.pose, old.intrinsics, new.intrinsics,
-                                 ties.uv_a, ties.uv_b)
-            z = x[np.isfinite(x).all(axis=1), 2]
             base = np.linalg.norm((new.prior.pose.position_enu_m
                                    - old.prior.pose.position_enu_m)[:2])
-            if len(z) >= 6 and base > 0.0:
-                heights.append(float(np.median(z)))
+            if base > 0.0:
+                heights.append(ties.raw_height_m)
                 weights.append(float(base) ** 2)
         if not heights:
             return None
@@ -614,9 +617,7 @@ class Frontend:
         height = self._tie_height(new, pair_ties)
         if height is None:
             return None
-        own = height - mc.feature_height_m
-        if own - ground_height_m < mc.surface_raised_min_m:
-            own = ground_height_m
+        own = self._raised_or_ground(height, ground_height_m)
         return own if abs(own - surface_m) >= mc.surface_raised_min_m else None
 
     def _neighbour_surface(self, new: _Stored, ground_height_m: float) -> float:
@@ -630,7 +631,13 @@ class Frontend:
         last = self._window[next(reversed(self._window))]
         if last.tie_height_m is None or not self._short_gap(last, new):
             return ground_height_m
-        surface = last.tie_height_m - mc.feature_height_m
+        return self._raised_or_ground(last.tie_height_m, ground_height_m)
+
+    def _raised_or_ground(self, tie_height_m: float, ground_height_m: float) -> float:
+        """The surface under ties at this height: the tie height less the features' height
+        when that stands ``surface_raised_min_m`` or more above the ground, else the ground."""
+        mc = self._config.matching
+        surface = tie_height_m - mc.feature_height_m
         return surface if surface - ground_height_m >= mc.surface_raised_min_m else \
             ground_height_m
 

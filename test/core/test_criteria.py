@@ -108,11 +108,13 @@ def test_a_pair_aligned_a_module_off_intersects_below_the_ground():
     pa, pb = _two_cameras()
     roof = np.column_stack([rng.uniform(-6, 6, 40), rng.uniform(-2, 6, 40), np.full(40, 7.0)])
     uva, uvb = _observe(roof, pa, pb)
-    right = crit.parallax_below_plane_m(pa, pb, K, K, uva, uvb, 0.0)
+    right = crit.parallax_below_plane_m(pa, pb, crit.raw_tie_height_m(pa, pb, K, K, uva, uvb),
+                                        0.0)
     # Above the ground by 7 m: parallax of baseline x 7 / 33 m, negative (not below).
     assert math.isclose(right, -3.7 * 7.0 / 33.0, rel_tol=1e-6)
     off = uvb.copy()
     off[:, 1] -= 34.0  # the next module of the roof array, one period along the flight line
-    below = crit.parallax_below_plane_m(pa, pb, K, K, uva, off, 0.0)
+    below = crit.parallax_below_plane_m(pa, pb, crit.raw_tie_height_m(pa, pb, K, K, uva, off),
+                                        0.0)
     assert below > 0.4  # the default pair_below_plane_shift_max_m
-    assert crit.parallax_below_plane_m(pa, pb, K, K, uva[:5], uvb[:5], 0.0) is None
+    assert crit.raw_tie_height_m(pa, pb, K, K, uva[:5], uvb[:5]) is None
