@@ -107,6 +107,8 @@ matcher_node:
     frontend.matching.offset_tolerance_m: 0.4
     # frontend.matching.offset_predictions (bool; see PipelineConfig)
     frontend.matching.offset_predictions: true
+    # frontend.matching.offset_at_ties (bool; see PipelineConfig)
+    frontend.matching.offset_at_ties: true
     # frontend.matching.plane_sweep_heights_m (list of float; see PipelineConfig)
     frontend.matching.plane_sweep_heights_m: []
     # frontend.matching.surface_from_neighbours (bool; see PipelineConfig)

@@ -300,6 +300,10 @@ class MatchConfig:
     # Predict the later pairs from poses corrected by the offsets (True) or from the raw priors
     # (False: offsets only judge the pairs).
     offset_predictions: bool = True
+    # Measure a pair's offset at its ties (median ground displacement from the prediction;
+    # offsets.tie_shift_m) instead of at the centre of its fitted mapping (ground_shift_m),
+    # which a few ties in one corner of a feature-poor image extrapolate by metres.
+    offset_at_ties: bool = True
     # Local surface height (plane sweep): rooftop arrays stand metres above the ground, where a
     # plane prediction at the mean ground height is off by a whole module along the flight line
     # (a perfect alias). The coarse alignment of the image's nearest-in-time pairs is scored at
@@ -345,7 +349,8 @@ class MatchConfig:
         check_range(self, 'plane_sweep_pairs', 1, 20)
         check_range(self, 'plane_sweep_margin', 0.0, 1.0)
         check_range(self, 'plane_sweep_radius_px', 1.0, 500.0)
-        check_bool(self, 'chain_offsets', 'offset_predictions', 'turn_loop_closure',
+        check_bool(self, 'chain_offsets', 'offset_predictions', 'offset_at_ties',
+                   'turn_loop_closure',
                    'surface_from_neighbours')
         check_range(self, 'min_line_ties_for_points', 6, 100000)
         check_range(self, 'pair_conflicts_min', 1, 100000)

@@ -42,7 +42,14 @@ from .matching import (
     prior_sigma_px,
 )
 from .neighbours import StripTracker, predicted_footprint, select_neighbours
-from .offsets import Offset, OffsetBook, consensus, corrected_pose, ground_shift_m
+from .offsets import (
+    Offset,
+    OffsetBook,
+    consensus,
+    corrected_pose,
+    ground_shift_m,
+    tie_shift_m,
+)
 from .points import PointFeatures, detect_points
 from .tracks import TrackBook, TrackObservation
 from .types import Frame, FrameStats, NeighbourStats, PosePrior, TieKind
@@ -440,7 +447,13 @@ class Frontend:
         h_pred = predicted_mapping(pose_a, pose_b, old.intrinsics, new.intrinsics, plane)
         if h_pred is None:
             return None
-        return ground_shift_m(h_pred, ties.h_ab, pose_b, new.intrinsics, plane)
+        if not mc.offset_at_ties:
+            return ground_shift_m(h_pred, ties.h_ab, pose_b, new.intrinsics, plane)
+        # Line endpoints lie on the line plane; points on the surface below it, whose parallax
+        # against the plane a short baseline keeps to centimetres.
+        on_plane = np.array([k != TieKind.POINT for k in ties.kinds], dtype=bool)
+        use = on_plane if on_plane.sum() >= mc.min_line_ties_for_points else slice(None)
+        return tie_shift_m(h_pred, ties.uv_a[use], ties.uv_b[use], pose_b, new.intrinsics, plane)
 
     def _updated_offset(self, offset_b: Offset, measured: list) -> Offset:
         """The new image's offset after one more accepted pair: the consensus of its family's

@@ -68,6 +68,30 @@ def ground_shift_m(h_predicted: np.ndarray, h_measured: np.ndarray, pose_b: Came
     return (ground[0] - ground[1])[:2]
 
 
+def tie_shift_m(h_predicted: np.ndarray, uv_a_px: np.ndarray, uv_b_px: np.ndarray,
+                pose_b: CameraPose, intrinsics_b: CameraIntrinsics,
+                plane_height_m: float) -> np.ndarray | None:
+    """The same correction measured at the ties themselves (east, north; m): the median over
+    the ties of where b sees each one minus where the predicted mapping puts it, on the plane
+    through b's (used) pose. Unlike the pair's fitted mapping at b's centre it does not
+    extrapolate: a few ties in one corner of the image measure the shift there, not a
+    homography's guess at the centre. None without a tie whose rays meet the plane."""
+    if len(uv_a_px) == 0:
+        return None
+    try:
+        predicted = apply_homography(h_predicted, np.asarray(uv_a_px, dtype=np.float64))
+        seen = intersect_plane(pose_b, intrinsics_b, np.asarray(uv_b_px, dtype=np.float64),
+                               plane_height_m)
+        put = intersect_plane(pose_b, intrinsics_b, predicted, plane_height_m)
+    except (np.linalg.LinAlgError, ValueError, ArithmeticError):
+        return None
+    d = (seen - put)[:, :2]
+    d = d[np.isfinite(d).all(axis=1)]
+    if not len(d):
+        return None
+    return np.median(d, axis=0)
+
+
 class OffsetBook:
     """Offsets of the window images, by stamp, with their families."""
 

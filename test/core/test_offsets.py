@@ -1,6 +1,7 @@
 """Footprint offsets: the measured correction of a pair, the consensus, families, and the
 front end's offsets against the simulator's true prior errors."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -8,6 +9,7 @@ from pv_thermal_matcher.core.frontend import Frontend
 from pv_thermal_matcher.core.geometry import (
     CameraIntrinsics,
     CameraPose,
+    apply_homography,
     enu_from_optical_dji,
     intersect_plane,
 )
@@ -18,6 +20,7 @@ from pv_thermal_matcher.core.offsets import (
     consensus,
     corrected_pose,
     ground_shift_m,
+    tie_shift_m,
 )
 from pv_thermal_matcher.sim.flight import FlightConfig
 from pv_thermal_matcher.sim.survey import SurveyConfig, simulate
@@ -41,6 +44,26 @@ def test_ground_shift_recovers_the_prior_error_of_the_new_image(error_en):
     # Corrected by its offset, the prior predicts the true mapping.
     h_fixed = predicted_mapping(a, corrected_pose(b_prior, shift), K, K, 1.0)
     np.testing.assert_allclose(h_fixed / h_fixed[2, 2], h_true / h_true[2, 2], atol=1e-9)
+
+
+def test_tie_shift_measures_the_prior_error_where_the_ties_are():
+    """A feature-poor pair: 14 ties in one corner of b, 0.3 px noise. The homography fitted to
+    them extrapolates to b's centre; the ties' own median displacement does not."""
+    rng = np.random.default_rng(3)
+    a, b_true = _nadir(0.0, 0.0), _nadir(0.5, 3.7, yaw_deg=1.0)
+    error = np.array([0.4, -0.7, 0.0])
+    b_prior = CameraPose(b_true.position_enu_m + error, b_true.enu_from_optical)
+    h_pred = predicted_mapping(a, b_prior, K, K, 1.0)
+    h_true = predicted_mapping(a, b_true, K, K, 1.0)
+    uv_b = rng.uniform([500.0, 400.0], [630.0, 500.0], (14, 2))  # one corner
+    uv_a = apply_homography(np.linalg.inv(h_true), uv_b)
+    uv_b_seen = uv_b + rng.normal(0.0, 0.3, uv_b.shape)
+    shift = tie_shift_m(h_pred, uv_a, uv_b_seen, b_prior, K, 1.0)
+    np.testing.assert_allclose(shift, error[:2], atol=0.02)
+    h_fit, _ = cv2.findHomography(uv_a, uv_b_seen, 0)
+    centre = ground_shift_m(h_pred, h_fit / h_fit[2, 2], b_prior, K, 1.0)
+    assert np.linalg.norm(centre - error[:2]) > 2 * np.linalg.norm(shift - error[:2])
+    assert tie_shift_m(h_pred, uv_a[:0], uv_b[:0], b_prior, K, 1.0) is None
 
 
 def test_ground_shift_is_none_when_the_ray_misses_the_plane():
