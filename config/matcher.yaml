@@ -213,6 +213,8 @@ matcher_node:
     smoother.refine_restart_gnss_rms_m: 1.0
     # smoother.refine_from_priors_above_m (float; see PipelineConfig)
     smoother.refine_from_priors_above_m: 3.0
+    # smoother.refine_restart_attitude_deg (float; see PipelineConfig)
+    smoother.refine_restart_attitude_deg: 2.0
     # tie observations for an image to count as aligned
     smoother.min_aligned_observations: 6
     # never reject residuals below this (pixel noise)

@@ -540,6 +540,13 @@ class SmootherConfig:
     # there they ended at 0.54/0.49/0.15 m (within the restart limit), from the priors at
     # 0.07/0.08/0.05 m. (A 300-image survey that strayed 1.5 m refined best from its solution.)
     refine_from_priors_above_m: float = 3.0
+    # ... or when the refined attitudes stray from the attitude priors by more than this (median
+    # angle over the aligned images; the priors' own error is ~1 deg): over flat ground a common
+    # roll of the cameras with a sideways shift of the points is a soft mode the tie points
+    # barely resist. 1000-image utility survey: refined from the incremental solution, the
+    # first strips ended rolled by 8 deg, the rest by 2.4 deg (1.91 deg median after the
+    # similarity); from the priors 0.82 deg.
+    refine_restart_attitude_deg: float = 2.0
     min_aligned_observations: int = 6  # tie observations for an image to count as aligned
     post_adjustment_min_px: float = 1.5  # never reject residuals below this (pixel noise)
     post_adjustment_max_rounds: int = 8  # iterations of the 3 x RMSE rejection (paper 2.2.3)
@@ -553,7 +560,8 @@ class SmootherConfig:
                      'max_triangulation_error_px', 'bootstrap_triangulation_error_px',
                      'resection_ransac_px', 'resection_max_offset_m',
                      'resection_max_rotation_deg', 'post_adjustment_min_px',
-                     'refine_restart_gnss_rms_m', 'refine_from_priors_above_m'):
+                     'refine_restart_gnss_rms_m', 'refine_from_priors_above_m',
+                     'refine_restart_attitude_deg'):
             check_range(self, name, 0.0, low_open=True)
         check_range(self, 'gnss_sigma_scale', 0.1, 100.0)
         check_range(self, 'attitude_sigma_scale', 0.1, 1000.0)

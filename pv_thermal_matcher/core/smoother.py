@@ -515,8 +515,9 @@ class Smoother:
 
         A window-by-window solution can drift along long strips (metres after ~100 images),
         and LM from a bent block stops in a bent block. When the solution strays from the GNSS
-        track by more than ``refine_restart_gnss_rms_m`` (after removing the common offset)
-        after the refinement, it restarts from the priors (:meth:`batch_adjust`) and
+        track by more than ``refine_restart_gnss_rms_m`` (after removing the common offset),
+        or its attitudes from the attitude priors by more than ``refine_restart_attitude_deg``
+        (median), after the refinement, it restarts from the priors (:meth:`batch_adjust`) and
         ``restarted`` is set; it starts from the priors at once when the incremental solution
         strayed more than ``refine_from_priors_above_m``. (Before the refinement the restart
         limit is no test: a 300-image survey strayed 1.5 m window by window, refined to
@@ -537,7 +538,8 @@ class Smoother:
         # Tracks that could not be triangulated early may have enough aligned views now.
         self._triangulate([tid for tid, t in self._tracks.items() if t.point is None], up)
         self._global(up, wide=False)
-        if self.gnss_deviation_rms_m() > limit:
+        if self.gnss_deviation_rms_m() > limit or \
+                self.attitude_deviation_deg() > self.config.refine_restart_attitude_deg:
             up = self.batch_adjust()
             up.restarted = True
         up.time_ms = (time.perf_counter() - t0) * 1e3
@@ -553,6 +555,13 @@ class Smoother:
             return 0.0
         d -= np.median(d, axis=0)
         return float(np.sqrt((d ** 2).mean(axis=0)).max())
+
+    def attitude_deviation_deg(self) -> float:
+        """Median angle (deg) between the aligned images' attitudes and their priors; 0 without
+        aligned images."""
+        angles = [rotation_angle_deg(c.pose.rotation().matrix(), c.prior.pose.enu_from_optical)
+                  for c in self._cams if c.aligned]
+        return float(np.median(angles)) if angles else 0.0
 
     def batch_adjust(self) -> SmootherUpdate:
         """Batch LM from the priors on the same tie points: the reference the incremental

@@ -178,6 +178,35 @@ def test_a_solution_bent_by_metres_is_refined_from_the_priors(survey):
     assert np.all(pos < 0.15), pos
 
 
+def test_a_solution_rolled_off_its_attitude_priors_is_refined_from_the_priors(survey):
+    """Over flat ground a common roll of every camera with a sideways shift of the points is
+    a soft mode: on a 1000-image survey LM refined from a solution rolled 8 deg stayed rolled.
+    This small survey's points are not flat enough to hold it there, so the first global solve
+    is made a no-op (the LM that stays put); refine() must see the attitudes far from their
+    priors, restart from the priors and recover the attitudes."""
+    sm = Smoother(CONFIG)
+    _run(survey, sm)
+    roll = gtsam.Rot3.Rx(math.radians(8.0))  # about east: across this survey's strips
+    for cam in sm._cams:
+        cam.pose = gtsam.Pose3(roll.compose(cam.pose.rotation()), cam.pose.translation())
+    assert sm.attitude_deviation_deg() > CONFIG.refine_restart_attitude_deg
+    assert sm.gnss_deviation_rms_m() < CONFIG.refine_restart_gnss_rms_m  # positions untouched
+    solve = sm._global
+    calls = []
+
+    def stays_put_once(up, wide):
+        calls.append(wide)
+        if len(calls) > 1:
+            solve(up, wide=wide)
+
+    sm._global = stays_put_once
+    up = sm.refine()
+    assert calls == [False, True]  # the refinement, then the batch from the priors
+    assert up.restarted
+    _, rot = _errors(survey, sm)
+    assert np.median(rot) < 0.5, rot
+
+
 def test_distorted_pixels_are_adjusted_undistorted_and_exported_as_observed(survey):
     """A lens with distortion: the tracks hold the undistorted pixels for the adjustment and
     the pixels as observed for the exports."""
