@@ -208,7 +208,7 @@ matcher_node:
     # LM iterations of the global refinement
     smoother.global_max_iterations: 40
     # smoother.refine_max_observations (int; see PipelineConfig)
-    smoother.refine_max_observations: 400000
+    smoother.refine_max_observations: 200000
     # smoother.refine_restart_gnss_rms_m (float; see PipelineConfig)
     smoother.refine_restart_gnss_rms_m: 1.0
     # smoother.refine_from_priors_above_m (float; see PipelineConfig)

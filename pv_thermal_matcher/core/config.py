@@ -529,8 +529,11 @@ class SmootherConfig:
     # Observations in the global LM at most (0: no limit); beyond it each image gets an equal
     # share from its longest tracks and the rest are triangulated again at the adjusted poses.
     # Bounds memory (1000 images x 524 observations, all in: 1.8 GB peak); on 118 images a
-    # share of 400 of ~800 per image cost 0.066 vs 0.056 deg median rotation error.
-    refine_max_observations: int = 400_000
+    # share of 400 of ~800 per image cost 0.066 vs 0.056 deg median rotation error. 200k
+    # instead of 400k on the dense 1000-image survey (process_bag): cameras 0.448 vs 0.439 m
+    # (3D, after similarity), rotation 0.334 vs 0.335 deg, peak RSS 1.23 GB; at 3758 images
+    # peak RSS 2.52 GB (2.98 GB with 400k and the previous front end), refinement 315 s.
+    refine_max_observations: int = 200_000
     # refine() restarts from the priors when the solution strays from GNSS by more than this
     # (per-axis RMS after the median offset): 998 images in strips of ~100, window by window,
     # drifted to 2-4 m and LM from there stopped at 1-2 m; from the priors it reached 0.04 m.
