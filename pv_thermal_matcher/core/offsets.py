@@ -58,14 +58,10 @@ def ground_shift_m(h_predicted: np.ndarray, h_measured: np.ndarray, pose_b: Came
     centre = np.array([[(intrinsics_b.width_px - 1) / 2.0, (intrinsics_b.height_px - 1) / 2.0]])
     try:
         in_a = apply_homography(np.linalg.inv(h_measured), centre)
-        predicted = apply_homography(h_predicted, in_a)
-        ground = intersect_plane(pose_b, intrinsics_b, np.vstack([centre, predicted]),
-                                 plane_height_m)
     except (np.linalg.LinAlgError, ValueError, ArithmeticError):
         return None
-    if not np.isfinite(ground).all():
-        return None
-    return (ground[0] - ground[1])[:2]
+    # The a-point that truly lands at b's centre is one tie.
+    return tie_shift_m(h_predicted, in_a, centre, pose_b, intrinsics_b, plane_height_m)
 
 
 def tie_shift_m(h_predicted: np.ndarray, uv_a_px: np.ndarray, uv_b_px: np.ndarray,
