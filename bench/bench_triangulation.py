@@ -121,14 +121,25 @@ def run_one(images: int, ties: str, seed: int, outliers: float, points: int,
     out['incremental'] = _score([e.pose for e in est], truth)
     out['incremental']['aligned'] = sum(e.aligned for e in est)
     t0, c0 = time.perf_counter(), time.process_time()
-    up = sm.refine()
+    if ties == 'frontend':
+        # The pipeline's own finish: the refinement, the guided second pass over the images
+        # rendered again (core.densify) and the refinement after it.
+        final = pipe.finish(revisit=lambda: (f.as_frame() for f in survey.frames()))
+        rejected = sum(st.rejected_post_adjustment for st in final.frame_stats)
+        restarted = None
+        if pipe.densify_stats is not None:
+            out['densify'] = {k: round(v, 1) if isinstance(v, float) else v
+                              for k, v in pipe.densify_stats.as_dict().items()}
+    else:
+        up = sm.refine()
+        rejected, restarted = up.rejected_post_adjustment, up.restarted
     out['refine_s'] = round(time.perf_counter() - t0, 2)
     out['refine_cpu_s'] = round(time.process_time() - c0, 2)
     est = sm.camera_estimates()
     out['refined'] = _score([e.pose for e in est], truth)
     out['refined']['aligned'] = sum(e.aligned for e in est)
-    out['refined']['rejected'] = up.rejected_post_adjustment
-    out['refined']['restarted_from_priors'] = up.restarted
+    out['refined']['rejected'] = rejected
+    out['refined']['restarted_from_priors'] = restarted
     total, used = sm.observation_counts()
     out['observations_total_used'] = [total, used]
     out['peak_rss_mb_before_batch'] = round(
@@ -169,6 +180,11 @@ def _table(results: list[dict]) -> str:
                     f"({r['peak_rss_mb_before_batch']:.0f} before batch{data_text}) | | "
                     f"observations "
                     f"total/used {r['observations_total_used']} | | | |")
+        d = r.get('densify')
+        if d:
+            rows.append(f"| {r['images']} | | | second pass | | {d['linked_pairs']} of "
+                        f"{d['candidate_pairs']} pairs linked ({d['merged']} merges, "
+                        f"{d['rejected_shift']} off the prediction) | | | {d['time_s']} s |")
     return '\n'.join(rows)
 
 

@@ -223,6 +223,38 @@ matcher_node:
     smoother.post_adjustment_max_rounds: 8
     # run the global LM in finish()
     smoother.global_refinement: true
+    # run the second pass in finish() when the images come again
+    densify.enabled: true
+    # a pair sharing more tracks than this was matched already
+    densify.shared_tracks_max: 5
+    # new pairs of one image at most, best overlap first
+    densify.pairs_per_image_max: 4
+    # block minus GNSS, b relative to a, east/north at most
+    densify.gnss_relative_max_m: 0.35
+    # refined poses, between the two images
+    densify.relative_position_sigma_m: 0.15
+    # refined attitudes, between the two images
+    densify.relative_attitude_sigma_deg: 0.1
+    # coarse alignment search radius at least
+    densify.search_radius_min_px: 8.0
+    # ... and at most (a module is ~28 px at 40 m)
+    densify.search_radius_max_px: 24.0
+    # a pair whose median 3D difference is larger is not linked
+    densify.shift_max_m: 1.5
+    # a tie farther than this from the median is skipped
+    densify.tie_deviation_max_m: 0.4
+    # neighbourhood of a pair, images each way on both sides
+    densify.consensus_images: 5
+    # a pair off its neighbours' median by more: dropped
+    densify.consensus_tolerance_m: 0.4
+    # ties on tracks higher above the ground: skipped
+    densify.raised_above_ground_m: 3.0
+    # grid cell of the local ground (m)
+    densify.ground_cell_m: 25.0
+    # a pair with fewer accepted ties is not linked
+    densify.min_ties: 12
+    # contradicting ties of a pair at most (fraction)
+    densify.conflict_fraction_max: 0.2
     # first image's height above ground: the initial ground height
     flight_height_m: 40.0
     # weight of each image's tie-point height estimate

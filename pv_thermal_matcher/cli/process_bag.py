@@ -82,6 +82,31 @@ def _configs(values: dict[str, Any]) -> tuple[Any, Any]:
     return unflatten(PipelineConfig, pipeline_names), unflatten(SyncConfig, sync_names)
 
 
+def _feed(assembler: Any, m: Any) -> list[Any] | None:
+    """One bag message into a FrameAssembler -> the frames it completed; None when the message
+    could not be decoded (a drop the assembler counts)."""
+    from ..core.errors import InputError
+    from ..io import bags, decode
+
+    a = assembler
+    try:
+        if m.topic in (bags.TOPIC_IMAGE, bags.TOPIC_IMAGE_COMPRESSED):
+            image, enc = (decode.image_from_msg(m.message) if m.topic == bags.TOPIC_IMAGE
+                          else decode.image_from_compressed_msg(m.message))
+            return a.add_image(decode.header_stamp_ns(m.message, 'image'), image, enc,
+                               decode.header_frame_id(m.message) or 'thermal_optical')
+        if m.topic == bags.TOPIC_CAMERA_INFO:
+            return a.set_intrinsics(decode.intrinsics_from_camera_info_msg(m.message))
+        if m.topic == bags.TOPIC_GNSS:
+            return a.add_fix(decode.gnss_fix_from_msg(m.message))
+        if m.topic == bags.TOPIC_ATTITUDE:
+            return a.add_attitude(decode.attitude_from_quaternion_msg(m.message))
+    except InputError as exc:
+        a.count_drop(m.log_time_ns, f'{m.topic} decode', str(exc))
+        return None
+    return []
+
+
 class _Run:
     """One bag through decode -> FrameAssembler -> Pipeline, with the MCAP log."""
 
@@ -100,26 +125,11 @@ class _Run:
 
     def feed(self, m: Any) -> list[Any]:
         """One bag message -> the frames it completed (decode errors are counted drops)."""
-        from ..core.errors import InputError
-        from ..io import bags, decode
-
-        a = self.assembler
-        try:
-            if m.topic in (bags.TOPIC_IMAGE, bags.TOPIC_IMAGE_COMPRESSED):
-                image, enc = (decode.image_from_msg(m.message) if m.topic == bags.TOPIC_IMAGE
-                              else decode.image_from_compressed_msg(m.message))
-                return a.add_image(decode.header_stamp_ns(m.message, 'image'), image, enc,
-                                   decode.header_frame_id(m.message) or 'thermal_optical')
-            if m.topic == bags.TOPIC_CAMERA_INFO:
-                return a.set_intrinsics(decode.intrinsics_from_camera_info_msg(m.message))
-            if m.topic == bags.TOPIC_GNSS:
-                return a.add_fix(decode.gnss_fix_from_msg(m.message))
-            if m.topic == bags.TOPIC_ATTITUDE:
-                return a.add_attitude(decode.attitude_from_quaternion_msg(m.message))
-        except InputError as exc:
+        frames = _feed(self.assembler, m)
+        if frames is None:
             self.decode_errors += 1
-            a.count_drop(m.log_time_ns, f'{m.topic} decode', str(exc))
-        return []
+            return []
+        return frames
 
     def process(self, frame: Any) -> None:
         result = self.pipeline.process(frame)
@@ -128,6 +138,26 @@ class _Run:
         self.images += 1
         self.last_ns = max(self.last_ns, frame.stamp_ns)
         self.log.write_frame_result(result)
+
+
+def _frames_again(bag: Path, sync_config: Any, max_images: int, progress: bool) -> Any:
+    """The bag's frames once more, assembled as in the first pass (the guided second pass)."""
+    from tqdm import tqdm
+
+    from ..core.sync import FrameAssembler
+    from ..io.bags import BagReader
+
+    assembler = FrameAssembler(sync_config)
+    images = 0
+    with tqdm(unit='img', disable=not progress, desc='second pass') as bar:
+        for m in BagReader(bag):
+            for frame in _feed(assembler, m) or ():
+                yield frame
+                images += 1
+                bar.update(1)
+            if max_images and images >= max_images:
+                return
+        yield from assembler.flush()
 
 
 def _write_exports(out: Path, run: _Run, survey: Any, *, refinement_s: float, truncated: bool,
@@ -227,17 +257,26 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
             raise BagError(msg)
         incremental_s = time.perf_counter() - t0
         t1 = time.perf_counter()
-        survey = run.pipeline.finish()
+        survey = run.pipeline.finish(
+            revisit=lambda: _frames_again(bag, sync_config, max_images, progress))
         refinement_s = time.perf_counter() - t1
         log.write_survey_result(survey, log_time_ns=run.last_ns)
-    note = f'bag truncated: {reader.error}' if reader.truncated else ''
+    notes = [f'bag truncated: {reader.error}'] if reader.truncated else []
+    ds = run.pipeline.densify_stats
+    if ds is not None:
+        notes.append(f'second pass (guided by the refined block): {ds.linked_pairs} of '
+                     f'{ds.candidate_pairs} unmatched overlapping pairs linked, '
+                     f'{ds.linked_ties} ties ({ds.merged} track merges), {ds.time_s:.0f} s')
+    note = '; '.join(notes)
     exports = _write_exports(out, run, survey, refinement_s=refinement_s,
                              truncated=reader.truncated, note=note)
     return {'bag': str(bag), 'output': str(out), 'images': run.images,
             'aligned': sum(c.aligned for c in survey.cameras), 'truncated': reader.truncated,
             'truncation': reader.error, 'drops': dict(run.assembler.drops),
             'frame_errors': run.pipeline.errors, 'incremental_s': round(incremental_s, 2),
-            'refinement_s': round(refinement_s, 2), **exports}
+            'refinement_s': round(refinement_s, 2),
+            'densify': None if run.pipeline.densify_stats is None
+            else run.pipeline.densify_stats.as_dict(), **exports}
 
 
 def main(args: list[str] | None = None) -> int:

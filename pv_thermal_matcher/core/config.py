@@ -586,3 +586,75 @@ class SmootherConfig:
         check_range(self, 'min_aligned_observations', 1, 10000)
         check_range(self, 'post_adjustment_max_rounds', 0, 100)
         check_bool(self, 'gnss_increments_in_refinement', 'global_refinement')
+
+
+# --- the guided second pass (core/densify.py) ---
+
+
+@dataclass(frozen=True)
+class DensifyConfig:
+    """A second matching pass after the global refinement (core/densify.py): image pairs that
+    overlap by delta_3 but were never matched (the sliding window had forgotten one of them:
+    the middle of the adjacent strip, flown minutes earlier) are matched with the refined
+    poses as the prediction, their ties join the tracks (extending or merging them) and the
+    block is refined again. It needs the images again: process_bag reads the bag a second
+    time; the live node does not run it.
+    """
+
+    enabled: bool = True  # run the second pass in finish() when the images come again
+    # Pairs: overlap >= delta_3 (footprints from the refined poses at each image's tie height),
+    # as in the first pass, and not matched there.
+    shared_tracks_max: int = 5  # a pair sharing more tracks than this was matched already
+    pairs_per_image_max: int = 4  # new pairs of one image at most, best overlap first
+    # ... and where the block's relative position of the two images agrees with the GNSS's:
+    # GNSS error is mostly a common offset and a slow wander (decimetres between strips), a
+    # break in the block (images aligned one module off) is a module.
+    gnss_relative_max_m: float = 0.35  # block minus GNSS, b relative to a, east/north at most
+    # One-sigma relative error of the refined poses of two images of adjacent strips; the
+    # search radius is 3 sigma of the predicted displacement (~14 px, 0.5 m at 40 m), clipped
+    # to the range below. Wider (0.3 m, 0.2 deg, 16-48 px): 1000-image utility survey cameras
+    # 0.55 m instead of 0.43 m after the similarity (more pairs aligned on the block's errors).
+    relative_position_sigma_m: float = 0.15  # refined poses, between the two images
+    relative_attitude_sigma_deg: float = 0.1  # refined attitudes, between the two images
+    search_radius_min_px: float = 8.0  # coarse alignment search radius at least
+    search_radius_max_px: float = 24.0  # ... and at most (a module is ~28 px at 40 m)
+    # Where the block puts the two sides of each tie (the two tracks' points, or a track's
+    # point and the other image's ray): the pair's median difference is the block's local error
+    # between the two images, a tie off that median is matched on a repetition (a module is
+    # 1 m; rooftop arrays, where one plane cannot predict both roof and ground).
+    shift_max_m: float = 1.5  # a pair whose median 3D difference is larger is not linked
+    tie_deviation_max_m: float = 0.4  # a tie farther than this from the median is skipped
+    # The pair's median against the medians of the pairs around it (both images within this
+    # many images in flight order): the block's error is smooth, a repetition is a module.
+    consensus_images: int = 5  # neighbourhood of a pair, images each way on both sides
+    consensus_tolerance_m: float = 0.4  # a pair off its neighbours' median by more: dropped
+    # Rooftop arrays: a cross-strip pair's plane cannot predict both the roof and the ground
+    # (metres of parallax over the strip spacing), and the surface it misses matches one
+    # module off. Ties on tracks higher than this above the pair's ground are not linked
+    # (panel tops stand 2.6 m up at most).
+    raised_above_ground_m: float = 3.0  # ties on tracks higher above the ground: skipped
+    # The ground around an image: the lowest of the 10th-percentile tie heights of the grid
+    # cells (this size, m) around its centre (an image over a roof sees only the roof).
+    ground_cell_m: float = 25.0  # grid cell of the local ground (m)
+    min_ties: int = 12  # a pair with fewer accepted ties is not linked
+    # A pair whose ties contradict the tracks (a track already in the other image at another
+    # pixel, or two tracks to merge that share an image: two points) is not linked at all.
+    conflict_fraction_max: float = 0.2  # contradicting ties of a pair at most (fraction)
+
+    def __post_init__(self) -> None:
+        check_bool(self, 'enabled')
+        check_range(self, 'shared_tracks_max', 0, 10**6)
+        check_range(self, 'pairs_per_image_max', 0, 1000)
+        check_range(self, 'gnss_relative_max_m', 0.0, 1000.0, low_open=True)
+        check_range(self, 'relative_position_sigma_m', 0.0, 100.0, low_open=True)
+        check_range(self, 'relative_attitude_sigma_deg', 0.0, 30.0, low_open=True)
+        check_range(self, 'search_radius_min_px', 0.0)
+        check_range(self, 'search_radius_max_px', 1.0)
+        check_range(self, 'shift_max_m', 0.0, 100.0, low_open=True)
+        check_range(self, 'tie_deviation_max_m', 0.0, 100.0, low_open=True)
+        check_range(self, 'consensus_images', 0, 10**6)
+        check_range(self, 'consensus_tolerance_m', 0.0, 100.0, low_open=True)
+        check_range(self, 'raised_above_ground_m', 0.0, 1000.0, low_open=True)
+        check_range(self, 'ground_cell_m', 0.0, 10000.0, low_open=True)
+        check_range(self, 'min_ties', 1, 10**6)
+        check_range(self, 'conflict_fraction_max', 0.0, 1.0)

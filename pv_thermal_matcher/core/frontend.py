@@ -184,6 +184,27 @@ class Frontend:
         for stamp in list(self._window):
             self.forget(stamp)
 
+    def describe(self, frame: Frame, *, turn: bool = False) -> _Stored:
+        """An image's features as the window stores them, outside the window (the guided second
+        pass, core.densify). ``turn``: it is a strip-end turn image (the slope criterion is
+        skipped for its pairs and its alignment must be unambiguous by the turn margin)."""
+        stats = FrameStats(stamp_ns=int(frame.stamp_ns))
+        gray, points, lines = self._extract(frame, stats)
+        small = align_image(gray, self._config.matching.align_scale)
+        return _Stored(int(frame.stamp_ns), frame.intrinsics, frame.prior, small, points, lines,
+                       -1, turn)
+
+    def match_stored(self, old: _Stored, new: _Stored, pose_a: CameraPose, pose_b: CameraPose,
+                     *, ground_height_m: float, surface_m: float) -> tuple[_Ties, FrameStats]:
+        """Match two described images predicted from the given poses with every criterion of a
+        window pair (no offset chain: the poses are the prediction). Returns the accepted ties
+        (none when the pair is ambiguous) and the pair's counts."""
+        stats = FrameStats(stamp_ns=new.stamp_ns)
+        nstats = NeighbourStats(old.stamp_ns, 0.0, matched=True)
+        stats.neighbours.append(nstats)
+        ties = self._pair(old, new, pose_a, pose_b, ground_height_m, surface_m, stats, nstats)
+        return (ties if nstats.matched else ties.drop()), stats
+
     def process(self, frame: Frame, *, ground_height_m: float,
                 refined_poses: Mapping[int, CameraPose] | None = None) -> FrontendOutput:
         """Classify, extract, select neighbours, match, apply criteria, extend tracks.

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import FrontendConfig, SmootherConfig, check_range
+from .config import DensifyConfig, FrontendConfig, SmootherConfig, check_range, replace
+from .densify import DensifyStats, densify
 from .errors import ConfigError, InputError, PvThermalError
 from .frontend import Frontend
 from .smoother import Smoother, release_freed_memory
@@ -28,6 +30,7 @@ class PipelineConfig:
 
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
+    densify: DensifyConfig = field(default_factory=DensifyConfig)
     flight_height_m: float = 40.0  # first image's height above ground: the initial ground height
     ground_height_update_weight: float = 0.3  # weight of each image's tie-point height estimate
     # The ground follows the terrain, not every roof or a bad live pose: the estimate is a low
@@ -47,8 +50,10 @@ class PipelineConfig:
 
     def __post_init__(self) -> None:
         if not isinstance(self.frontend, FrontendConfig) or \
-                not isinstance(self.smoother, SmootherConfig):
-            msg = 'PipelineConfig.frontend / .smoother must be FrontendConfig / SmootherConfig'
+                not isinstance(self.smoother, SmootherConfig) or \
+                not isinstance(self.densify, DensifyConfig):
+            msg = ('PipelineConfig.frontend / .smoother / .densify must be FrontendConfig / '
+                   'SmootherConfig / DensifyConfig')
             raise ConfigError(msg)
         check_range(self, 'flight_height_m', 0.0, 10000.0, low_open=True)
         check_range(self, 'ground_height_update_weight', 0.0, 1.0)
@@ -88,6 +93,7 @@ class Pipeline:
         self._ground_height_m: float | None = None
         self._ground_updates = 0
         self.errors = 0  # frames that failed and were counted
+        self.densify_stats: DensifyStats | None = None  # the second pass, when finish() ran it
 
     @property
     def ground_height_m(self) -> float | None:
@@ -164,16 +170,28 @@ class Pipeline:
         self._ground_height_m += step
         self._ground_updates += 1
 
-    def finish(self) -> SurveyResult:
+    def finish(self, revisit: Callable[[], Iterable[Frame]] | None = None) -> SurveyResult:
         """Global refinement (batch LM over all images and tie points, post-adjustment
         rejection), then every camera and tie point. The frame stats carry the final
         ``aligned`` flags and the rejections made against the global solution. The front
         end's window is released first (its features are not needed any more), so later
-        frames are matched against nothing."""
+        frames are matched against nothing.
+
+        ``revisit``: the survey's frames again, in flight order (process_bag reads the bag a
+        second time). With it and ``densify.enabled``, the guided second pass (core.densify)
+        matches the overlapping pairs the window never saw with the refined poses, links
+        their ties into the tracks and refines again; ``densify_stats`` says what it did.
+        Tracks it merges keep the id of the longer one."""
         self.frontend.release()
-        if self.config.smoother.global_refinement and self.smoother.image_count:
+        cfg = self.config
+        if cfg.smoother.global_refinement and self.smoother.image_count:
             up = self.smoother.refine()
             release_freed_memory()  # the LM's freed GBs, before the exports allocate
+            if revisit is not None and cfg.densify.enabled:
+                self.densify_stats = self._densify(revisit())
+                if self.densify_stats.linked_pairs:
+                    up = self.smoother.refine()
+                    release_freed_memory()
             # The global solution judges every observation again: its counts replace the
             # window counts made against partial solutions.
             for stamp, stats in self._stats.items():
@@ -183,3 +201,16 @@ class Pipeline:
             if cam.stamp_ns in self._stats:
                 self._stats[cam.stamp_ns].aligned = cam.aligned
         return SurveyResult(cameras, self.smoother.tie_points(), tuple(self._stats.values()))
+
+    def _densify(self, frames: Iterable[Frame]) -> DensifyStats:
+        """The second pass with a front end that predicts from the refined poses."""
+        dc, fc = self.config.densify, self.config.frontend
+        matching = replace(fc.matching, relative_position_sigma_m=dc.relative_position_sigma_m,
+                           relative_attitude_sigma_deg=dc.relative_attitude_sigma_deg,
+                           search_radius_min_px=dc.search_radius_min_px,
+                           search_radius_max_px=dc.search_radius_max_px)
+        frontend = Frontend(replace(fc, matching=matching))
+        turns = {s: st.strip_end_turn for s, st in self._stats.items()}
+        ground = self._ground_height_m if self._ground_height_m is not None else 0.0
+        return densify(self.smoother, frontend, frames, dc, turns=turns,
+                       overlap_min=fc.criteria.footprint_overlap_min, ground_height_m=ground)

@@ -54,6 +54,7 @@ import numpy as np
 from .config import CriteriaConfig, SmootherConfig
 from .errors import InputError
 from .geometry import CameraIntrinsics, CameraPose, rotation_angle_deg
+from .tracks import TrackObservation
 from .types import CameraEstimate, Observation, PosePrior, TieKind, TiePoint
 
 X = gtsam.symbol_shorthand.X  # camera pose of image index i
@@ -86,6 +87,21 @@ class SmootherUpdate:
     rejected_by_stamp: dict[int, int] = field(default_factory=dict)
     restarted: bool = False  # refine(): the solution strayed from GNSS; restarted from priors
     time_ms: float = 0.0
+
+
+@dataclass
+class LinkCounts:
+    """What :meth:`Smoother.link_pair` did with one pair's ties."""
+
+    new: int = 0  # ties that started a track
+    extended: int = 0  # ties that extended a track to the other image
+    merged: int = 0  # ties that merged two tracks
+    same: int = 0  # ties already in one track
+    conflicts: int = 0  # ties that contradict the tracks (skipped)
+    inconsistent: int = 0  # ties too far from the pair's median 3D difference (skipped)
+    raised: int = 0  # ties on a track above the height limit (skipped)
+    shift_m: float = 0.0  # the pair's median 3D difference of the two sides (m)
+    rejected: bool = False  # too many conflicts, or the median too large: nothing linked
 
 
 class _Camera:
@@ -159,6 +175,11 @@ def _project(rotations: np.ndarray, centres: np.ndarray, cal: np.ndarray,
     return np.stack([u, v], axis=1), depth
 
 
+def _closest_on_ray(origin: np.ndarray, direction: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """The point of the ray (unit ``direction``) nearest to ``point``."""
+    return origin + direction * float((point - origin) @ direction)
+
+
 def release_freed_memory() -> bool:
     """Hand the heap that a large adjustment freed back to the OS (glibc ``malloc_trim``).
 
@@ -216,6 +237,10 @@ class Smoother:
             gtsam.noiseModel.mEstimator.Cauchy.Create(config.cauchy_k_sigma * 10.0),
             gtsam.noiseModel.Isotropic.Sigma(2, sigma))
         self._landmark_noise = gtsam.noiseModel.Isotropic.Sigma(3, config.landmark_prior_sigma_m)
+        # link_pair: per camera, pixel -> track (built on demand); merged track -> survivor
+        self._pixel_index: dict[int, dict[tuple[int, int], int]] = {}
+        self._merged_into: dict[int, int] = {}
+        self._next_track: int | None = None
 
     # ------------------------------------------------------------------------------------------
     # Queries
@@ -335,12 +360,7 @@ class Smoother:
         for ci, obs in by_cam.items():
             cam = self._cams[ci]
             raw = np.array([[o.u_px, o.v_px] for o in obs], dtype=np.float64)
-            uv = raw
-            distorted = bool(cam.intrinsics.distortion)
-            if distorted:
-                k = cam.intrinsics.matrix
-                uv = cv2.undistortPoints(raw.reshape(-1, 1, 2), k,
-                                         np.asarray(cam.intrinsics.distortion), P=k).reshape(-1, 2)
+            uv = self._undistorted(ci, raw)
             for o, r, u in zip(obs, raw, uv):
                 tid = int(o.track_id)
                 t = self._tracks.get(tid)
@@ -508,6 +528,218 @@ class Smoother:
             chosen.update(mine)
         self._solve(free, sorted(chosen), up, wide=wide, max_iterations=cfg.window_max_iterations,
                     resolve=False, increments=True, attitude_scale=cfg.attitude_sigma_scale)
+
+    # ------------------------------------------------------------------------------------------
+    # The guided second pass (core.densify): ties between images already in the block
+
+    def shared_tracks(self, stamp_a: int, stamp_b: int) -> int:
+        """How many tracks two images both observe."""
+        ca, cb = self._cams[self._index[stamp_a]], self._cams[self._index[stamp_b]]
+        return len(set(ca.tracks) & set(cb.tracks))
+
+    def intrinsics(self, stamp_ns: int) -> CameraIntrinsics:
+        return self._cams[self._index[stamp_ns]].intrinsics
+
+    def prior(self, stamp_ns: int) -> PosePrior:
+        return self._cams[self._index[stamp_ns]].prior
+
+    def points_enu_m(self) -> np.ndarray:
+        """Every triangulated tie point (N, 3), ENU m."""
+        pts = [t.point for t in self._tracks.values() if t.point is not None]
+        return np.array(pts, dtype=np.float64).reshape(-1, 3)
+
+    def tie_heights_m(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """Heights (ENU up, m) of an image's triangulated tie points: (points, line endpoints)."""
+        cam = self._cams[self._index[stamp_ns]]
+        pts, ends = [], []
+        for tid in cam.tracks:
+            t = self._tracks[tid]
+            if t.point is not None:
+                (pts if t.kind == TieKind.POINT else ends).append(float(t.point[2]))
+        return np.asarray(pts), np.asarray(ends)
+
+    def link_pair(self, stamp_a: int, stamp_b: int, uv_a: np.ndarray, uv_b: np.ndarray,
+                  kinds: list[TieKind], *, conflict_fraction_max: float,
+                  pair_shift_max_m: float, tie_deviation_max_m: float,
+                  height_max_m: float = math.inf) -> LinkCounts:
+        """Join a pair's ties (pixels as observed) to the tracks: a tie whose feature has a
+        track in one image extends that track to the other, one whose features have a track in
+        each image merges the two (the same ground point reached from two strips), one with
+        none starts a track. Merged and new tracks are triangulated again by the next
+        :meth:`refine`.
+
+        Checks, against the current solution:
+
+        * a tie that contradicts the tracks (the track already has another pixel in the other
+          image, or the two tracks share an image: two different points) is a conflict and
+          skipped; a pair with more conflicts than ``conflict_fraction_max`` of its ties is
+          not linked at all (``rejected``);
+        * each extending or merging tie measures where the block puts the two sides: a
+          track's point against the other image's ray through the tie's pixel there (both
+          ways for a merge), across the ray, so a track's depth error does not count. The
+          pair's median of those 3D differences is the block's local
+          error between the two images: above ``pair_shift_max_m`` the pair is not linked
+          (aligned on a repetition); a tie farther than ``tie_deviation_max_m`` from the
+          median is skipped (``inconsistent``: a feature matched one module off, as on rooftop
+          arrays, where the pair's plane is metres off for one of the two surfaces);
+        * a tie whose track stands above ``height_max_m`` (ENU up) is skipped (``raised``).
+        """
+        ca, cb = self._index[stamp_a], self._index[stamp_b]
+        counts = LinkCounts()
+        if self._next_track is None:  # above every id ever given, merged ones included
+            self._next_track = max(self._tracks, default=-1) + 1
+        rays_a, rays_b = self._rays(ca, uv_a), self._rays(cb, uv_b)
+
+        def plan(i: int) -> tuple[str, int | None, int | None]:
+            ta, tb = self._track_at(ca, uv_a[i]), self._track_at(cb, uv_b[i])
+            if ta is not None and tb is not None:
+                if ta == tb:
+                    return 'same', ta, tb
+                shared = set(self._tracks[ta].cams) & set(self._tracks[tb].cams)
+                return ('conflict' if shared else 'merge'), ta, tb
+            if ta is not None:
+                return ('conflict' if cb in self._tracks[ta].cams else 'extend'), ta, None
+            if tb is not None:
+                return ('conflict' if ca in self._tracks[tb].cams else 'extend'), None, tb
+            return 'new', None, None
+
+        n = len(kinds)
+        plans = [plan(i) for i in range(n)]
+        conflicts = sum(p[0] == 'conflict' for p in plans)
+        if conflicts > conflict_fraction_max * n:
+            counts.rejected = True
+            counts.conflicts = conflicts
+            return counts
+        diffs = {i: self._tie_difference(rays_a, rays_b, i, ta, tb)
+                 for i, (what, ta, tb) in enumerate(plans) if what in ('merge', 'extend')}
+        known = np.array([d for d in diffs.values() if d is not None]).reshape(-1, 3)
+        median = np.median(known, axis=0) if len(known) else np.zeros(3)
+        if len(known) >= 3 and not float(np.linalg.norm(median)) <= pair_shift_max_m:
+            counts.rejected = True
+            counts.shift_m = float(np.linalg.norm(median))
+            return counts
+        counts.shift_m = float(np.linalg.norm(median))
+        for i in range(n):
+            what, ta, tb = plan(i)  # again: earlier ties of the pair changed the tracks
+            d = diffs.get(i)
+            if any(t is not None and self._tracks[t].point is not None and
+                   self._tracks[t].point[2] > height_max_m for t in (ta, tb)):
+                counts.raised += 1
+            elif what in ('merge', 'extend') and d is not None and \
+                    not float(np.linalg.norm(d - median)) <= tie_deviation_max_m:
+                counts.inconsistent += 1
+            elif what == 'same':
+                counts.same += 1
+            elif what == 'conflict':
+                counts.conflicts += 1
+            elif what == 'merge':
+                self._merge_tracks(ta, tb)
+                counts.merged += 1
+            elif what == 'extend':
+                tid, ci, uv = (ta, cb, uv_b[i]) if ta is not None else (tb, ca, uv_a[i])
+                self._add_raw(tid, ci, uv, kinds[i])
+                counts.extended += 1
+            else:
+                tid = self._next_track
+                self._next_track += 1
+                self._add_raw(tid, ca, uv_a[i], kinds[i])
+                self._add_raw(tid, cb, uv_b[i], kinds[i])
+                counts.new += 1
+        return counts
+
+    def pair_difference_m(self, stamp_a: int, stamp_b: int, uv_a: np.ndarray,
+                          uv_b: np.ndarray) -> tuple[np.ndarray | None, int]:
+        """The median 3D difference (m, ENU) where the block puts the two sides of a pair's
+        ties (see :meth:`link_pair`) and how many ties measured it; (None, 0) when no tie has
+        a triangulated track. Changes nothing."""
+        ca, cb = self._index[stamp_a], self._index[stamp_b]
+        rays_a, rays_b = self._rays(ca, uv_a), self._rays(cb, uv_b)
+        found = []
+        for i in range(len(uv_a)):
+            ta, tb = self._track_at(ca, uv_a[i]), self._track_at(cb, uv_b[i])
+            if ta is not None and ta == tb:
+                continue
+            d = self._tie_difference(rays_a, rays_b, i, ta, tb)
+            if d is not None:
+                found.append(d)
+        if not found:
+            return None, 0
+        return np.median(np.array(found), axis=0), len(found)
+
+    def _tie_difference(self, rays_a: tuple[np.ndarray, np.ndarray],
+                        rays_b: tuple[np.ndarray, np.ndarray], i: int, ta: int | None,
+                        tb: int | None) -> np.ndarray | None:
+        """Where the block puts tie i's b side minus its a side (m), None when unknown: a
+        track's point against the other image's ray through the tie's pixel (both ways when
+        both sides have one), across the ray, not between two triangulated points: a track
+        seen from one strip has its depth (height) errors, which are no repetition."""
+        pa = None if ta is None else self._tracks[ta].point
+        pb = None if tb is None else self._tracks[tb].point
+        found = []
+        if pa is not None:
+            found.append(_closest_on_ray(rays_b[0], rays_b[1][i], pa) - pa)
+        if pb is not None:
+            found.append(pb - _closest_on_ray(rays_a[0], rays_a[1][i], pb))
+        return np.mean(found, axis=0) if found else None
+
+    def _undistorted(self, ci: int, raw: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) as observed -> undistorted (the adjustment's pixels)."""
+        intr = self._cams[ci].intrinsics
+        raw = np.asarray(raw, dtype=np.float64).reshape(-1, 2)
+        if not intr.distortion or not len(raw):
+            return raw
+        k = intr.matrix
+        return cv2.undistortPoints(raw.reshape(-1, 1, 2), k, np.asarray(intr.distortion),
+                                   P=k).reshape(-1, 2)
+
+    def _rays(self, ci: int, raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Camera ci's centre (3,) and unit rays (N, 3) in ENU through pixels as observed."""
+        cam = self._cams[ci]
+        pose = _camera_pose(cam.pose)
+        return pose.position_enu_m, pose.rays_enu(self._undistorted(ci, raw), cam.intrinsics)
+
+    def release_pixel_index(self) -> None:
+        """Free the pixel -> track lookups :meth:`link_pair` built."""
+        self._pixel_index.clear()
+        self._merged_into.clear()
+
+    @staticmethod
+    def _pixel_key(uv: np.ndarray | tuple[float, float]) -> tuple[int, int]:
+        return round(float(uv[0]) * 1000.0), round(float(uv[1]) * 1000.0)
+
+    def _track_at(self, ci: int, uv: np.ndarray) -> int | None:
+        """The track observed at exactly this pixel (as observed, to 1e-3 px) in camera ci."""
+        index = self._pixel_index.get(ci)
+        if index is None:
+            index = {}
+            for tid in self._cams[ci].tracks:
+                t = self._tracks[tid]
+                index[self._pixel_key(t.raw_at(t.cams.index(ci)))] = tid
+            self._pixel_index[ci] = index
+        tid = index.get(self._pixel_key(uv))
+        while tid is not None and tid in self._merged_into:
+            tid = self._merged_into[tid]
+        return tid
+
+    def _add_raw(self, tid: int, ci: int, uv: np.ndarray, kind: TieKind) -> None:
+        """One observation (pixel as observed) of track tid in camera ci."""
+        ob = TrackObservation(tid, kind, self._cams[ci].stamp_ns, float(uv[0]), float(uv[1]))
+        self._attach([ob], SmootherUpdate())
+        if ci in self._pixel_index:
+            self._pixel_index[ci][self._pixel_key(uv)] = tid
+
+    def _merge_tracks(self, ta: int, tb: int) -> None:
+        """Move the shorter track's observations into the longer one (no shared image)."""
+        keep, gone = (ta, tb) if len(self._tracks[ta].cams) >= len(self._tracks[tb].cams) \
+            else (tb, ta)
+        tk, tg = self._tracks[keep], self._tracks.pop(gone)
+        for k, ci in enumerate(tg.cams):
+            tk.add(ci, tg.uv_at(k), tg.raw_at(k))
+            tk.active[-1] = tg.active[k]
+            tracks = self._cams[ci].tracks
+            tracks[tracks.index(gone)] = keep
+        tk.point = None
+        self._merged_into[gone] = keep
 
     def refine(self) -> SmootherUpdate:
         """Global batch LM over every image, from the incremental solution, with the

@@ -1,5 +1,6 @@
 """Incremental aerial triangulation on synthetic tie points from known geometry (seeded)."""
 
+import dataclasses
 import math
 import sys
 from pathlib import Path
@@ -254,3 +255,63 @@ def test_release_freed_memory_hands_fragmented_heap_back():
     assert release_freed_memory()
     assert rss_mb() < before - 60.0  # ~120 MB were freed
     assert len(keep) == 100
+
+
+def _split_survey(survey, second):
+    """The survey's observations with every track cut in two where the flight passes from the
+    images before ``second`` to the rest: two strips that were never matched."""
+    stamps = {im.stamp_ns for im in survey.images[second:]}
+    return [[dataclasses.replace(o, track_id=o.track_id + 10 ** 6) if o.stamp_ns in stamps
+             else o for o in im.observations] for im in survey.images]
+
+
+def test_link_pair_merges_extends_and_refuses_contradicting_ties():
+    survey = make_survey(strips=2, per_strip=9, turn_images=0, outlier_fraction=0.0, seed=1)
+    half = len(survey.images) // 2
+    obs = _split_survey(survey, half)
+    sm = Smoother(CONFIG)
+    for im, o in zip(survey.images, obs):
+        sm.add_image(im.stamp_ns, im.prior, survey.intrinsics, o)
+    sm.refine()
+    by_image = [{o.track_id % 10 ** 6: o for o in group if o.stamp_ns == im.stamp_ns}
+                for im, group in zip(survey.images, obs)]
+    # The image of the second strip that sees most of the first strip's last image's points.
+    a = half - 1
+    b = max(range(half, len(survey.images)),
+            key=lambda j: len(by_image[a].keys() & by_image[j].keys()))
+    common = sorted(by_image[a].keys() & by_image[b].keys())
+    assert len(common) >= 20
+    sa, sb = survey.images[a].stamp_ns, survey.images[b].stamp_ns
+    assert sm.shared_tracks(sa, sb) == 0
+
+    def uv(i, ids):
+        return np.array([[by_image[i][j].u_px, by_image[i][j].v_px] for j in ids])
+
+    kinds = [by_image[a][j].kind for j in common]
+    checks = {'conflict_fraction_max': 0.2, 'pair_shift_max_m': 1.5, 'tie_deviation_max_m': 0.4}
+    tracks_before = sm.track_count
+    # Matched three modules off (84 px ~ 3 m at 40 m): the block puts the new pixels' rays
+    # metres from the tracks' points; the pair is refused whole.
+    off = sm.link_pair(sa, sb, uv(a, common), uv(b, common) + [84.0, 0.0], kinds, **checks)
+    assert off.rejected and 2.0 < off.shift_m < 4.0
+    assert sm.shared_tracks(sa, sb) == 0 and sm.track_count == tracks_before
+    counts = sm.link_pair(sa, sb, uv(a, common), uv(b, common), kinds, **checks)
+    # The two strips, joined by nothing, float apart by their GNSS errors (decimetres): that
+    # is the pair's median, and every tie agrees with it.
+    assert not counts.rejected and counts.conflicts == 0 and counts.shift_m < 1.0
+    # Every tie had a track in each image: one merge each, the survivor is in both strips.
+    assert counts.merged + counts.inconsistent == len(common) and counts.inconsistent <= 2
+    assert counts.new == counts.extended == 0
+    assert sm.shared_tracks(sa, sb) == counts.merged
+    assert sm.track_count == tracks_before - counts.merged
+    # The same features paired one off (a repetition shift): every tie pairs two merged tracks
+    # that share images, a contradiction; the pair is refused whole.
+    shifted = common[1:] + common[:1]
+    again = sm.link_pair(sa, sb, uv(a, common), uv(b, shifted), kinds, **checks)
+    assert again.rejected and again.conflicts >= len(common) - 2
+    assert sm.shared_tracks(sa, sb) == counts.merged
+    # The merged block refines: the tracks that span both strips are triangulated again.
+    sm.refine()
+    merged = [tp for tp in sm.tie_points() if {o.stamp_ns for o in tp.observations} >= {sa, sb}]
+    assert len(merged) >= len(common) // 2 and all(tp.position_enu_m is not None
+                                                    for tp in merged)

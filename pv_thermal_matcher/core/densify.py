@@ -1,0 +1,294 @@
+"""The guided second pass: the pairs the sliding window never saw, predicted from the refined
+block (``DensifyConfig``).
+
+The first pass matches each new image against a window of recent images, so two images of
+adjacent strips are paired only where the strips meet (their ends, flown seconds apart); the
+middle of a strip was flown minutes before its neighbour's and has left the window. The block
+is then held together across strips by its ends and the GNSS alone: on a 1000-image survey 19 %
+of the observations were in tracks spanning strips, and the cameras settled at 0.2-0.3 m after
+the similarity while tracks merged across strips by the truth gave 0.08 m.
+
+After the global refinement the poses predict a pair to decimetres (the GNSS predicted to
+metres, more than a panel module), so those pairs can be matched now with a search that stays
+inside one module. This pass:
+
+1. plans the pairs: aligned images whose footprints (refined poses, each image's own tie
+   height) overlap by delta_3 and that share at most ``shared_tracks_max`` tracks (not matched
+   before), best overlap first, at most ``pairs_per_image_max`` new pairs per image;
+2. reads the images again in flight order (``frames``), describes each image that has a pair,
+   keeps it until its last partner has been read, and matches each pair with the refined poses
+   through the front end's own pair matcher and criteria (``Frontend.match_stored``);
+3. drops a pair with fewer than ``min_ties`` ties, and one whose two sides the block puts
+   apart by a different amount than around it (``consensus_images``,
+   ``consensus_tolerance_m``: the block's error between two strips is smooth along them, a
+   pair aligned one module off differs by the module);
+4. links the rest into the tracks (``Smoother.link_pair``: extend, merge, or start tracks),
+   checked against the block: a pair whose two sides the block puts more than
+   ``shift_max_m`` apart (median) is aligned on a repetition and not linked, a tie off that
+   median by more than ``tie_deviation_max_m`` is skipped (rooftop arrays: one plane cannot
+   predict both the roof and the ground, and the other surface matches one module off), and
+   a pair contradicting the tracks is not linked.
+
+The caller refines the block again afterwards (``Pipeline.finish``).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import DensifyConfig
+from .frontend import Frontend
+from .geometry import CameraPose, footprint_overlap
+from .neighbours import predicted_footprint
+from .smoother import Smoother
+from .types import Frame
+
+
+@dataclass
+class DensifyStats:
+    """What the second pass did (process_bag's summary.json, ``densify``)."""
+
+    candidate_pairs: int = 0  # planned: overlapping aligned pairs not matched before
+    matched_pairs: int = 0  # matched with at least min_ties ties
+    rejected_consensus: int = 0  # the block's difference disagrees with the pairs around it
+    rejected_shift: int = 0  # the block puts the two sides more than shift_max_m apart
+    rejected_conflicts: int = 0  # pairs contradicting the tracks, not linked
+    linked_pairs: int = 0
+    linked_ties: int = 0  # ties of the linked pairs
+    new_tracks: int = 0
+    extended: int = 0
+    merged: int = 0
+    conflicts: int = 0  # single ties of linked pairs skipped: they contradict the tracks
+    inconsistent: int = 0  # ... skipped: off the pair's median 3D difference
+    raised: int = 0  # ... skipped: on a raised structure (raised_above_ground_m)
+    images_described: int = 0
+    errors: int = 0  # images or pairs that failed (counted, skipped)
+    time_s: float = 0.0
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True)
+class _Surface:
+    ground_m: float  # the ground around the image (ENU up, m)
+    surface_m: float  # the plane under its line ties (their median less the features' height)
+
+
+def _surfaces(smoother: Smoother, poses: Mapping[int, CameraPose], feature_height_m: float,
+              fallback_m: float, cell_m: float) -> dict[int, _Surface]:
+    """Per image: the ground (the lowest 10th-percentile tie height of the grid cells around
+    the image: an image over a rooftop array sees only the roof, its neighbours the ground)
+    and the plane under its line ties (their median less the features' height)."""
+    pts = smoother.points_enu_m()
+    cells: dict[tuple[int, int], float] = {}
+    if len(pts):
+        keys = np.floor(pts[:, :2] / cell_m).astype(np.int64)
+        order = np.lexsort((keys[:, 1], keys[:, 0]))
+        keys, heights = keys[order], pts[order, 2]
+        bounds = np.nonzero(np.any(np.diff(keys, axis=0) != 0, axis=1))[0] + 1
+        for ks, hs in zip(np.split(keys, bounds), np.split(heights, bounds)):
+            cells[(int(ks[0, 0]), int(ks[0, 1]))] = float(np.percentile(hs, 10))
+    out = {}
+    for stamp, pose in poses.items():
+        _, ends = smoother.tie_heights_m(stamp)
+        cx, cy = (int(v) for v in np.floor(pose.position_enu_m[:2] / cell_m))
+        around = [cells[(cx + i, cy + j)] for i in (-1, 0, 1) for j in (-1, 0, 1)
+                  if (cx + i, cy + j) in cells]
+        ground = min(around) if around else fallback_m
+        surface = float(np.median(ends)) - feature_height_m if len(ends) >= 10 else ground
+        out[stamp] = _Surface(ground, max(ground, surface))
+    return out
+
+
+def _agrees_with_gnss(smoother: Smoother, poses: Mapping[int, CameraPose], a: int, b: int,
+                      config: DensifyConfig) -> bool:
+    """Does the block put image b where the GNSS puts it relative to a (east/north, within
+    ``gnss_relative_max_m``)? The first pass can leave a break in the block: a run of images
+    aligned one module off against its neighbours, glued to them only by the GNSS. A pair
+    across the break predicted from the block matches the break's module (its ties agree
+    with the block perfectly and are all wrong): 81 such pairs of 1291 on the 1000-image
+    utility survey, their block and GNSS differences 0.66 m median against 0.24 m for the
+    right pairs."""
+    d_block = poses[b].position_enu_m - poses[a].position_enu_m
+    d_gnss = smoother.prior(b).pose.position_enu_m - smoother.prior(a).pose.position_enu_m
+    return float(np.linalg.norm((d_block - d_gnss)[:2])) <= config.gnss_relative_max_m
+
+
+def plan_pairs(smoother: Smoother, poses: Mapping[int, CameraPose],
+               surfaces: Mapping[int, _Surface], config: DensifyConfig,
+               overlap_min: float) -> list[tuple[int, int, float]]:
+    """The pairs to match: (earlier stamp, later stamp, overlap), in the later image's order."""
+    stamps = sorted(poses)
+    prints, centres, radii, keep = [], [], [], []
+    for s in stamps:
+        fp = predicted_footprint(poses[s], smoother.intrinsics(s), surfaces[s].ground_m)
+        if fp is None:
+            continue
+        c = fp.mean(axis=0)
+        prints.append(fp)
+        centres.append(c)
+        radii.append(float(np.max(np.linalg.norm(fp - c, axis=1))))
+        keep.append(s)
+    if not keep:
+        return []
+    centres_m, radii_m = np.array(centres), np.array(radii)
+    scored = []
+    for i in range(len(keep)):
+        d = np.linalg.norm(centres_m[i + 1:] - centres_m[i], axis=1)
+        for j in np.nonzero(d < radii_m[i + 1:] + radii_m[i])[0] + i + 1:
+            overlap = footprint_overlap(prints[i], prints[j])
+            if overlap >= overlap_min and \
+                    smoother.shared_tracks(keep[i], keep[j]) <= config.shared_tracks_max and \
+                    _agrees_with_gnss(smoother, poses, keep[i], keep[j], config):
+                scored.append((keep[i], keep[j], overlap))
+    scored.sort(key=lambda p: (-p[2], p[0], p[1]))
+    per_image: dict[int, int] = {}
+    chosen = []
+    for a, b, overlap in scored:
+        if per_image.get(a, 0) < config.pairs_per_image_max and \
+                per_image.get(b, 0) < config.pairs_per_image_max:
+            chosen.append((a, b, overlap))
+            per_image[a] = per_image.get(a, 0) + 1
+            per_image[b] = per_image.get(b, 0) + 1
+    chosen.sort(key=lambda p: (p[1], p[0]))
+    return chosen
+
+
+def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
+            config: DensifyConfig, *, turns: Mapping[int, bool], overlap_min: float,
+            ground_height_m: float, clock: Callable[[], float] = time.perf_counter
+            ) -> DensifyStats:
+    """Run the second pass (module doc) on a refined ``smoother``; ``frontend`` is configured
+    for refined predictions (its matching sigmas and search radii from ``config``), ``frames``
+    are the survey's images again (other stamps are skipped), ``turns`` the strip-end turn
+    flags of the first pass. Never raises for a bad image or pair: counted in ``errors``."""
+    t0 = clock()
+    stats = DensifyStats()
+    poses = {c.stamp_ns: c.pose for c in smoother.camera_estimates() if c.aligned}
+    fh = frontend.config.matching.feature_height_m
+    surfaces = _surfaces(smoother, poses, fh, ground_height_m, config.ground_cell_m)
+    pairs = plan_pairs(smoother, poses, surfaces, config, overlap_min)
+    stats.candidate_pairs = len(pairs)
+    partners: dict[int, list[int]] = {}
+    last_use: dict[int, int] = {}
+    for a, b, _ in pairs:
+        partners.setdefault(b, []).append(a)
+        last_use[a] = max(last_use.get(a, 0), b)
+    stored: dict = {}
+    matched: list[_Matched] = []
+    for frame in frames:
+        if not pairs:
+            break
+        stamp = int(frame.stamp_ns)
+        if stamp not in partners and stamp not in last_use:
+            continue
+        try:
+            new = frontend.describe(frame, turn=bool(turns.get(stamp, False)))
+            stats.images_described += 1
+        except Exception:  # a bad image is a counted skip, never a stop
+            stats.errors += 1
+            continue
+        for a in partners.get(stamp, ()):
+            old = stored.get(a)
+            if old is None:
+                continue
+            try:
+                m = _match(smoother, frontend, old, new, poses, surfaces, config)
+            except Exception:  # a degenerate pair is a counted skip
+                stats.errors += 1
+                continue
+            if m is not None:
+                matched.append(m)
+        if last_use.get(stamp, 0) > stamp:
+            stored[stamp] = new
+        for a in [s for s in stored if last_use[s] <= stamp]:
+            del stored[a]
+    stored.clear()
+    stats.matched_pairs = len(matched)
+    order = {s: i for i, s in enumerate(sorted(poses))}
+    for m, agrees in zip(matched, _agree_with_neighbours(matched, order, config)):
+        if not agrees:
+            stats.rejected_consensus += 1
+            continue
+        _link(smoother, m, config, stats)
+    smoother.release_pixel_index()
+    stats.time_s = clock() - t0
+    return stats
+
+
+@dataclass(frozen=True)
+class _Matched:
+    """A matched pair waiting for the consensus: its ties and the block's difference."""
+
+    stamp_a: int
+    stamp_b: int
+    uv_a: np.ndarray
+    uv_b: np.ndarray
+    kinds: list
+    difference_m: np.ndarray | None  # Smoother.pair_difference_m before any pair is linked
+    ground_m: float  # the pair's ground height (ENU up, m)
+
+
+def _match(smoother: Smoother, frontend: Frontend, old, new, poses: Mapping[int, CameraPose],
+           surfaces: Mapping[int, _Surface], config: DensifyConfig) -> _Matched | None:
+    sa, sb = surfaces[old.stamp_ns], surfaces[new.stamp_ns]
+    ties, _ = frontend.match_stored(
+        old, new, poses[old.stamp_ns], poses[new.stamp_ns],
+        ground_height_m=0.5 * (sa.ground_m + sb.ground_m),
+        surface_m=0.5 * (sa.surface_m + sb.surface_m))
+    if len(ties.keys_b) < config.min_ties:
+        return None
+    diff, count = smoother.pair_difference_m(old.stamp_ns, new.stamp_ns, ties.uv_a, ties.uv_b)
+    return _Matched(old.stamp_ns, new.stamp_ns, ties.uv_a, ties.uv_b, list(ties.kinds),
+                    diff if count >= 3 else None, 0.5 * (sa.ground_m + sb.ground_m))
+
+
+def _agree_with_neighbours(matched: list[_Matched], order: Mapping[int, int],
+                           config: DensifyConfig) -> list[bool]:
+    """Per pair: does the block's difference between its two images agree, within
+    ``consensus_tolerance_m``, with the median of the pairs around it (both images within
+    ``consensus_images`` of its own in flight order)? The block's error between two strips is
+    smooth along them; a pair aligned one module off stands out by the module. A pair with
+    fewer than two such neighbours is judged by ``shift_max_m`` alone (in link_pair)."""
+    ia = np.array([order[m.stamp_a] for m in matched], dtype=np.int64)
+    ib = np.array([order[m.stamp_b] for m in matched], dtype=np.int64)
+    known = np.array([m.difference_m is not None for m in matched], dtype=bool)
+    diff = np.array([np.zeros(3) if m.difference_m is None else m.difference_m
+                     for m in matched]).reshape(-1, 3)
+    w = config.consensus_images
+    out = []
+    for p in range(len(matched)):
+        near = known & (np.abs(ia - ia[p]) <= w) & (np.abs(ib - ib[p]) <= w)
+        if not known[p] or near.sum() < 3:
+            out.append(True)
+            continue
+        centre = np.median(diff[near], axis=0)
+        out.append(float(np.linalg.norm(diff[p] - centre)) <= config.consensus_tolerance_m)
+    return out
+
+
+def _link(smoother: Smoother, m: _Matched, config: DensifyConfig, stats: DensifyStats) -> None:
+    counts = smoother.link_pair(m.stamp_a, m.stamp_b, m.uv_a, m.uv_b, m.kinds,
+                                conflict_fraction_max=config.conflict_fraction_max,
+                                pair_shift_max_m=config.shift_max_m,
+                                tie_deviation_max_m=config.tie_deviation_max_m,
+                                height_max_m=m.ground_m + config.raised_above_ground_m)
+    if counts.rejected:
+        if counts.shift_m > config.shift_max_m:
+            stats.rejected_shift += 1
+        else:
+            stats.rejected_conflicts += 1
+        return
+    stats.linked_pairs += 1
+    stats.linked_ties += len(m.kinds)
+    stats.new_tracks += counts.new
+    stats.extended += counts.extended
+    stats.merged += counts.merged
+    stats.conflicts += counts.conflicts
+    stats.inconsistent += counts.inconsistent
+    stats.raised += counts.raised

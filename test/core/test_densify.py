@@ -1,0 +1,96 @@
+"""The guided second pass on a small simulated survey whose window forgets the adjacent strip.
+
+With a 4-image window the middle of each strip is never paired with the strip beside it (as in
+the middle of the 165-image strips of a 1000-image survey under the default 120-image window).
+The second pass must pair those images from the refined poses, with the truth saying its ties
+are right, and tie the strips together.
+"""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from pv_thermal_matcher.core.config import DensifyConfig, replace
+from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
+from pv_thermal_matcher.io.exports import tie_rows
+from pv_thermal_matcher.sim.evaluate import camera_errors, tie_point_metrics
+from pv_thermal_matcher.sim.flight import FlightConfig
+from pv_thermal_matcher.sim.survey import SurveyConfig, simulate
+
+
+SURVEY = SurveyConfig(seed=3, flight=FlightConfig(strips=3, images_per_strip=9, turn_images=1))
+
+
+@pytest.fixture(scope='module')
+def survey():
+    return simulate(SURVEY)
+
+
+@pytest.fixture(scope='module')
+def frames(survey):
+    return [f.as_frame() for f in survey.frames()]  # rendered once, read twice by each run
+
+
+def _run(frames, enabled):
+    base = PipelineConfig()
+    neighbours = replace(base.frontend.neighbours, window_images=4)
+    config = replace(base, frontend=replace(base.frontend, neighbours=neighbours),
+                     densify=DensifyConfig(enabled=enabled))
+    pipe = Pipeline(config)
+    for f in frames:
+        pipe.process(f)
+    return pipe, pipe.finish(revisit=lambda: iter(frames))
+
+
+@pytest.fixture(scope='module')
+def runs(frames):
+    return {enabled: _run(frames, enabled) for enabled in (False, True)}
+
+
+def _cross_strip_pairs(truth, tie_points):
+    """Image pairs of different (straight) strips that share a track."""
+    pairs = set()
+    for tp in tie_points:
+        stamps = sorted({o.stamp_ns for o in tp.observations})
+        for a, b in itertools.combinations(stamps, 2):
+            sa, sb = truth.strips.get(a, -1), truth.strips.get(b, -1)
+            if sa >= 0 and sb >= 0 and sa != sb:
+                pairs.add((a, b))
+    return pairs
+
+
+def test_second_pass_ties_the_strips_the_window_never_paired(runs, survey):
+    (_, off), (pipe, on) = runs[False], runs[True]
+    stats = pipe.densify_stats
+    assert runs[False][0].densify_stats is None
+    assert stats.candidate_pairs >= 6 and stats.linked_pairs >= 6 and stats.errors == 0
+    assert stats.merged > 0  # the same ground point reached from two strips is one track
+    before = _cross_strip_pairs(survey.truth, off.tie_points)
+    after = _cross_strip_pairs(survey.truth, on.tie_points)
+    assert len(after) >= len(before) + stats.linked_pairs
+    # The truth judges every pair of observations in the merged tracks.
+    metrics = tie_point_metrics(survey.truth, tie_rows(on.tie_points))
+    assert metrics['pair_precision_across_strips'] >= 0.995
+    assert metrics['pairs_across_strips'] > tie_point_metrics(
+        survey.truth, tie_rows(off.tie_points))['pairs_across_strips']
+
+
+def test_second_pass_keeps_every_image_aligned_and_the_block_as_good(runs, survey):
+    errors = {}
+    for enabled, (_, final) in runs.items():
+        assert all(c.aligned for c in final.cameras)
+        errors[enabled] = camera_errors(survey.truth, [c.stamp_ns for c in final.cameras],
+                                        [c.pose for c in final.cameras])
+    on, off = ([errors[e]['position_rmse_helmert'][k] for k in ('x_m', 'y_m', 'z_m')]
+               for e in (True, False))
+    on, off = np.array(on), np.array(off)
+    assert np.all(on <= off + 0.01), (on, off)
+
+
+def test_without_the_images_again_there_is_no_second_pass(frames):
+    pipe = Pipeline()
+    for f in frames[:6]:
+        pipe.process(f)
+    pipe.finish()
+    assert pipe.densify_stats is None
