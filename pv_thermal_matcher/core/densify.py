@@ -206,16 +206,26 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
                 matched.append(m)
         if last_use.get(stamp, 0) > stamp:
             stored[stamp] = new
+        else:
+            smoother.release_pixel_index(stamp)  # rebuilt when its pairs are linked
         for a in [s for s in stored if last_use[s] <= stamp]:
             del stored[a]
+            smoother.release_pixel_index(a)
     stored.clear()
     stats.matched_pairs = len(matched)
     order = {s: i for i, s in enumerate(sorted(poses))}
-    for m, agrees in zip(matched, _agree_with_neighbours(matched, order, config)):
-        if not agrees:
+    last_pair = {}  # stamp -> index of the last matched pair it is in
+    for i, m in enumerate(matched):
+        last_pair[m.stamp_a] = last_pair[m.stamp_b] = i
+    for i, (m, agrees) in enumerate(zip(matched, _agree_with_neighbours(matched, order,
+                                                                       config))):
+        if agrees:
+            _link(smoother, m, config, stats)
+        else:
             stats.rejected_consensus += 1
-            continue
-        _link(smoother, m, config, stats)
+        for stamp in (m.stamp_a, m.stamp_b):
+            if last_pair[stamp] == i:  # its pixel lookup is not needed again
+                smoother.release_pixel_index(stamp)
     smoother.release_pixel_index()
     stats.time_s = clock() - t0
     return stats

@@ -698,8 +698,12 @@ class Smoother:
         pose = _camera_pose(cam.pose)
         return pose.position_enu_m, pose.rays_enu(self._undistorted(ci, raw), cam.intrinsics)
 
-    def release_pixel_index(self) -> None:
-        """Free the pixel -> track lookups :meth:`link_pair` built."""
+    def release_pixel_index(self, stamp_ns: int | None = None) -> None:
+        """Free the pixel -> track lookups :meth:`link_pair` built: one image's (it will not
+        be linked again), or all of them and the merge records (None: the pass is over)."""
+        if stamp_ns is not None:
+            self._pixel_index.pop(self._index.get(stamp_ns, -1), None)
+            return
         self._pixel_index.clear()
         self._merged_into.clear()
 

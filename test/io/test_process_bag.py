@@ -167,3 +167,18 @@ def test_the_node_parameter_file_configures_the_bag_processor(tmp_path):
     bad.write_text('matcher_node:\n  ros__parameters:\n    smoother.no_such_field: 1\n')
     with pytest.raises(ConfigError, match='no_such_field'):
         _configs(load_params(bad))
+
+
+def test_the_second_pass_reads_the_bag_again_and_links_the_pairs_the_window_missed(tmp_path):
+    # The whole sample (two strips of 6 and a turn) through a 3-image window: the second
+    # strip's later images never meet the first strip's beside them.
+    out = tmp_path / 'out'
+    result = process_bag(SAMPLE / 'survey', out, progress=False,
+                         params={'frontend.neighbours.window_images': 3})
+    d = result['densify']
+    assert d['candidate_pairs'] >= 2 and d['linked_pairs'] >= 2 and d['errors'] == 0
+    # The bag read again gives the same features: the ties find the first pass's tracks.
+    assert d['merged'] + d['extended'] > 0
+    assert result['aligned'] == result['images'] == 14
+    summary = json.loads((out / 'summary.json').read_text())
+    assert 'second pass' in summary['note']
