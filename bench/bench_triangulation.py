@@ -184,7 +184,8 @@ def _table(results: list[dict]) -> str:
         if d:
             rows.append(f"| {r['images']} | | | second pass | | {d['linked_pairs']} of "
                         f"{d['candidate_pairs']} pairs linked ({d['merged']} merges, "
-                        f"{d['rejected_shift']} off the prediction) | | | {d['time_s']} s |")
+                        f"{d['rejected_shift'] + d['rejected_consensus']} refused by the "
+                        f"block checks) | | | {d['time_s']} s (rendering again included) |")
     return '\n'.join(rows)
 
 
