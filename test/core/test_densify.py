@@ -18,7 +18,6 @@ from pv_thermal_matcher.sim.evaluate import camera_errors, tie_point_metrics
 from pv_thermal_matcher.sim.flight import FlightConfig
 from pv_thermal_matcher.sim.survey import SurveyConfig, simulate
 
-
 SURVEY = SurveyConfig(seed=3, flight=FlightConfig(strips=3, images_per_strip=9, turn_images=1))
 
 

@@ -102,7 +102,9 @@ def test_replayed_bag_gives_offline_tie_points_counts_bad_input_and_survives_sig
                         [str(bag.path), '--rate', '4', '--wait-for-subscribers', '10'],
                         DOMAIN_LIVE, tmp_path / 'replay.log')
         n = len(expected)
-        assert spin_until(lambda: len(arrays) >= n, 90), (tmp_path / 'node.log').read_text()
+        # Both topics: a loaded machine delivered the last FrameStats after the last array.
+        assert spin_until(lambda: len(arrays) >= n and len(stats) >= n, 90), \
+            (tmp_path / 'node.log').read_text()
         assert replay.wait(timeout=30) == 0, (tmp_path / 'replay.log').read_text()
 
         def status():
