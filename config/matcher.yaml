@@ -225,6 +225,8 @@ matcher_node:
     smoother.global_refinement: true
     # run the second pass in finish() when the images come again
     densify.enabled: true
+    # a block straying more from the GNSS: no pass
+    densify.block_gnss_deviation_max_m: 0.5
     # a pair sharing more tracks than this was matched already
     densify.shared_tracks_max: 5
     # new pairs of one image at most, best overlap first

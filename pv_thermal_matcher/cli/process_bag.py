@@ -263,7 +263,9 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
         log.write_survey_result(survey, log_time_ns=run.last_ns)
     notes = [f'bag truncated: {reader.error}'] if reader.truncated else []
     ds = run.pipeline.densify_stats
-    if ds is not None:
+    if ds is not None and ds.skipped:
+        notes.append(f'second pass skipped: {ds.skipped}')
+    elif ds is not None:
         notes.append(f'second pass (guided by the refined block): {ds.linked_pairs} of '
                      f'{ds.candidate_pairs} unmatched overlapping pairs linked, '
                      f'{ds.linked_ties} ties ({ds.merged} track merges), {ds.time_s:.0f} s')

@@ -602,6 +602,11 @@ class DensifyConfig:
     """
 
     enabled: bool = True  # run the second pass in finish() when the images come again
+    # Only a block that follows the GNSS track can guide (per-axis RMS of block minus GNSS
+    # after their median offset, Smoother.gnss_deviation_rms_m): 0.29 and 0.21 m on the
+    # 1000-image dense and utility surveys (the pass improved both), 0.94 m on the 3758-image
+    # survey, where it cut pair precision from 97.4 to 91.2 % (cameras the same).
+    block_gnss_deviation_max_m: float = 0.5  # a block straying more from the GNSS: no pass
     # Pairs: overlap >= delta_3 (footprints from the refined poses at each image's tie height),
     # as in the first pass, and not matched there.
     shared_tracks_max: int = 5  # a pair sharing more tracks than this was matched already
@@ -643,6 +648,7 @@ class DensifyConfig:
 
     def __post_init__(self) -> None:
         check_bool(self, 'enabled')
+        check_range(self, 'block_gnss_deviation_max_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'shared_tracks_max', 0, 10**6)
         check_range(self, 'pairs_per_image_max', 0, 1000)
         check_range(self, 'gnss_relative_max_m', 0.0, 1000.0, low_open=True)

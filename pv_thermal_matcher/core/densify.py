@@ -12,6 +12,8 @@ After the global refinement the poses predict a pair to decimetres (the GNSS pre
 metres, more than a panel module), so those pairs can be matched now with a search that stays
 inside one module. This pass:
 
+0. runs only when the refined block follows the GNSS track (``block_gnss_deviation_max_m``):
+   a block bent or broken by a metre predicts no better than the repetition it must resolve;
 1. plans the pairs: aligned images whose footprints (refined poses, each image's own tie
    height) overlap by delta_3 and that share at most ``shared_tracks_max`` tracks (not matched
    before), best overlap first, at most ``pairs_per_image_max`` new pairs per image;
@@ -68,8 +70,9 @@ class DensifyStats:
     images_described: int = 0
     errors: int = 0  # images or pairs that failed (counted, skipped)
     time_s: float = 0.0
+    skipped: str = ''  # why the pass did not run (the block too far from the GNSS)
 
-    def as_dict(self) -> dict[str, float]:
+    def as_dict(self) -> dict[str, float | str]:
         return dict(self.__dict__)
 
 
@@ -169,6 +172,11 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     flags of the first pass. Never raises for a bad image or pair: counted in ``errors``."""
     t0 = clock()
     stats = DensifyStats()
+    deviation = smoother.gnss_deviation_rms_m()
+    if deviation > config.block_gnss_deviation_max_m:
+        stats.skipped = (f'the refined block strays {deviation:.2f} m from the GNSS track '
+                         f'(> block_gnss_deviation_max_m {config.block_gnss_deviation_max_m})')
+        return stats
     poses = {c.stamp_ns: c.pose for c in smoother.camera_estimates() if c.aligned}
     fh = frontend.config.matching.feature_height_m
     surfaces = _surfaces(smoother, poses, fh, ground_height_m, config.ground_cell_m)

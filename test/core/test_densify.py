@@ -31,11 +31,11 @@ def frames(survey):
     return [f.as_frame() for f in survey.frames()]  # rendered once, read twice by each run
 
 
-def _run(frames, enabled):
+def _run(frames, enabled, **densify):
     base = PipelineConfig()
     neighbours = replace(base.frontend.neighbours, window_images=4)
     config = replace(base, frontend=replace(base.frontend, neighbours=neighbours),
-                     densify=DensifyConfig(enabled=enabled))
+                     densify=DensifyConfig(enabled=enabled, **densify))
     pipe = Pipeline(config)
     for f in frames:
         pipe.process(f)
@@ -85,6 +85,15 @@ def test_second_pass_keeps_every_image_aligned_and_the_block_as_good(runs, surve
                for e in (True, False))
     on, off = np.array(on), np.array(off)
     assert np.all(on <= off + 0.01), (on, off)
+
+
+def test_a_block_straying_from_the_gnss_guides_nothing(frames, runs):
+    # The same run with the block judged against a limit it cannot meet: counted, skipped,
+    # and the result is the first pass's.
+    pipe, final = _run(frames, True, block_gnss_deviation_max_m=1e-6)
+    assert 'strays' in pipe.densify_stats.skipped and pipe.densify_stats.linked_pairs == 0
+    off = runs[False][1]
+    assert len(final.tie_points) == len(off.tie_points)
 
 
 def test_without_the_images_again_there_is_no_second_pass(frames):
