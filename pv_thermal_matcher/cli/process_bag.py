@@ -277,8 +277,7 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
             'truncation': reader.error, 'drops': dict(run.assembler.drops),
             'frame_errors': run.pipeline.errors, 'incremental_s': round(incremental_s, 2),
             'refinement_s': round(refinement_s, 2),
-            'densify': None if run.pipeline.densify_stats is None
-            else run.pipeline.densify_stats.as_dict(), **exports}
+            'densify': None if ds is None else ds.as_dict(), **exports}
 
 
 def main(args: list[str] | None = None) -> int:

@@ -98,7 +98,7 @@ def _surfaces(smoother: Smoother, poses: Mapping[int, CameraPose], feature_heigh
             cells[(int(ks[0, 0]), int(ks[0, 1]))] = float(np.percentile(hs, 10))
     out = {}
     for stamp, pose in poses.items():
-        _, ends = smoother.tie_heights_m(stamp)
+        ends = smoother.line_tie_heights_m(stamp)
         cx, cy = (int(v) for v in np.floor(pose.position_enu_m[:2] / cell_m))
         around = [cells[(cx + i, cy + j)] for i in (-1, 0, 1) for j in (-1, 0, 1)
                   if (cx + i, cy + j) in cells]
@@ -255,15 +255,15 @@ class _Matched:
 def _match(smoother: Smoother, frontend: Frontend, old, new, poses: Mapping[int, CameraPose],
            surfaces: Mapping[int, _Surface], config: DensifyConfig) -> _Matched | None:
     sa, sb = surfaces[old.stamp_ns], surfaces[new.stamp_ns]
-    ties, _ = frontend.match_stored(
-        old, new, poses[old.stamp_ns], poses[new.stamp_ns],
-        ground_height_m=0.5 * (sa.ground_m + sb.ground_m),
-        surface_m=0.5 * (sa.surface_m + sb.surface_m))
+    ground = 0.5 * (sa.ground_m + sb.ground_m)
+    ties, _ = frontend.match_stored(old, new, poses[old.stamp_ns], poses[new.stamp_ns],
+                                    ground_height_m=ground,
+                                    surface_m=0.5 * (sa.surface_m + sb.surface_m))
     if len(ties.keys_b) < config.min_ties:
         return None
     diff, count = smoother.pair_difference_m(old.stamp_ns, new.stamp_ns, ties.uv_a, ties.uv_b)
     return _Matched(old.stamp_ns, new.stamp_ns, ties.uv_a, ties.uv_b, list(ties.kinds),
-                    diff if count >= 3 else None, 0.5 * (sa.ground_m + sb.ground_m))
+                    diff if count >= 3 else None, ground)
 
 
 def _agree_with_neighbours(matched: list[_Matched], order: Mapping[int, int],

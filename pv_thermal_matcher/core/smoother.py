@@ -548,15 +548,12 @@ class Smoother:
         pts = [t.point for t in self._tracks.values() if t.point is not None]
         return np.array(pts, dtype=np.float64).reshape(-1, 3)
 
-    def tie_heights_m(self, stamp_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """Heights (ENU up, m) of an image's triangulated tie points: (points, line endpoints)."""
+    def line_tie_heights_m(self, stamp_ns: int) -> np.ndarray:
+        """Heights (ENU up, m) of an image's triangulated line-endpoint tie points."""
         cam = self._cams[self._index[stamp_ns]]
-        pts, ends = [], []
-        for tid in cam.tracks:
-            t = self._tracks[tid]
-            if t.point is not None:
-                (pts if t.kind == TieKind.POINT else ends).append(float(t.point[2]))
-        return np.asarray(pts), np.asarray(ends)
+        return np.array([self._tracks[tid].point[2] for tid in cam.tracks
+                         if self._tracks[tid].point is not None
+                         and self._tracks[tid].kind != TieKind.POINT], dtype=np.float64)
 
     def link_pair(self, stamp_a: int, stamp_b: int, uv_a: np.ndarray, uv_b: np.ndarray,
                   kinds: list[TieKind], *, conflict_fraction_max: float,
@@ -610,9 +607,10 @@ class Smoother:
             counts.rejected = True
             counts.conflicts = conflicts
             return counts
-        diffs = {i: self._tie_difference(rays_a, rays_b, i, ta, tb)
-                 for i, (what, ta, tb) in enumerate(plans) if what in ('merge', 'extend')}
-        known = np.array([d for d in diffs.values() if d is not None]).reshape(-1, 3)
+        diffs = self._differences(rays_a, rays_b, ((i, ta, tb) for i, (what, ta, tb)
+                                                   in enumerate(plans)
+                                                   if what in ('merge', 'extend')))
+        known = np.array(list(diffs.values())).reshape(-1, 3)
         median = np.median(known, axis=0) if len(known) else np.zeros(3)
         if len(known) >= 3 and not float(np.linalg.norm(median)) <= pair_shift_max_m:
             counts.rejected = True
@@ -653,34 +651,36 @@ class Smoother:
         ties (see :meth:`link_pair`) and how many ties measured it; (None, 0) when no tie has
         a triangulated track. Changes nothing."""
         ca, cb = self._index[stamp_a], self._index[stamp_b]
-        rays_a, rays_b = self._rays(ca, uv_a), self._rays(cb, uv_b)
-        found = []
-        for i in range(len(uv_a)):
-            ta, tb = self._track_at(ca, uv_a[i]), self._track_at(cb, uv_b[i])
-            if ta is not None and ta == tb:
-                continue
-            d = self._tie_difference(rays_a, rays_b, i, ta, tb)
-            if d is not None:
-                found.append(d)
-        if not found:
+        tracks = ((i, self._track_at(ca, uv_a[i]), self._track_at(cb, uv_b[i]))
+                  for i in range(len(uv_a)))
+        diffs = self._differences(self._rays(ca, uv_a), self._rays(cb, uv_b),
+                                  ((i, ta, tb) for i, ta, tb in tracks
+                                   if ta is None or ta != tb))
+        if not diffs:
             return None, 0
-        return np.median(np.array(found), axis=0), len(found)
+        return np.median(np.array(list(diffs.values())), axis=0), len(diffs)
 
-    def _tie_difference(self, rays_a: tuple[np.ndarray, np.ndarray],
-                        rays_b: tuple[np.ndarray, np.ndarray], i: int, ta: int | None,
-                        tb: int | None) -> np.ndarray | None:
-        """Where the block puts tie i's b side minus its a side (m), None when unknown: a
-        track's point against the other image's ray through the tie's pixel (both ways when
-        both sides have one), across the ray, not between two triangulated points: a track
-        seen from one strip has its depth (height) errors, which are no repetition."""
-        pa = None if ta is None else self._tracks[ta].point
-        pb = None if tb is None else self._tracks[tb].point
-        found = []
-        if pa is not None:
-            found.append(_closest_on_ray(rays_b[0], rays_b[1][i], pa) - pa)
-        if pb is not None:
-            found.append(pb - _closest_on_ray(rays_a[0], rays_a[1][i], pb))
-        return np.mean(found, axis=0) if found else None
+    def _differences(self, rays_a: tuple[np.ndarray, np.ndarray],
+                     rays_b: tuple[np.ndarray, np.ndarray],
+                     ties: Iterable[tuple[int, int | None, int | None]]
+                     ) -> dict[int, np.ndarray]:
+        """Per tie (index i, track at its a pixel, track at its b pixel): where the block puts
+        its b side minus its a side (m), for the ties where it is known: a track's point
+        against the other image's ray through the tie's pixel (both ways when both sides have
+        one), across the ray, not between two triangulated points: a track seen from one
+        strip has its depth (height) errors, which are no repetition."""
+        out = {}
+        for i, ta, tb in ties:
+            pa = None if ta is None else self._tracks[ta].point
+            pb = None if tb is None else self._tracks[tb].point
+            found = []
+            if pa is not None:
+                found.append(_closest_on_ray(rays_b[0], rays_b[1][i], pa) - pa)
+            if pb is not None:
+                found.append(pb - _closest_on_ray(rays_a[0], rays_a[1][i], pb))
+            if found:
+                out[i] = np.mean(found, axis=0)
+        return out
 
     def _undistorted(self, ci: int, raw: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) as observed -> undistorted (the adjustment's pixels)."""
