@@ -6,6 +6,7 @@ The second pass must pair those images from the refined poses, with the truth sa
 are right, and tie the strips together.
 """
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -31,12 +32,15 @@ def frames(survey):
     return [f.as_frame() for f in survey.frames()]  # rendered once, read twice by each run
 
 
-def _run(frames, enabled, **densify):
+def _pipeline(window_images, **densify):
     base = PipelineConfig()
-    neighbours = replace(base.frontend.neighbours, window_images=4)
-    config = replace(base, frontend=replace(base.frontend, neighbours=neighbours),
-                     densify=DensifyConfig(enabled=enabled, **densify))
-    pipe = Pipeline(config)
+    neighbours = replace(base.frontend.neighbours, window_images=window_images)
+    return Pipeline(replace(base, frontend=replace(base.frontend, neighbours=neighbours),
+                            densify=DensifyConfig(**densify)))
+
+
+def _run(frames, enabled, **densify):
+    pipe = _pipeline(4, enabled=enabled, **densify)
     for f in frames:
         pipe.process(f)
     return pipe, pipe.finish(revisit=lambda: iter(frames))
@@ -94,6 +98,20 @@ def test_a_block_straying_from_the_gnss_guides_nothing(frames, runs):
     assert 'strays' in pipe.densify_stats.skipped and pipe.densify_stats.linked_pairs == 0
     off = runs[False][1]
     assert len(final.tie_points) == len(off.tie_points)
+
+
+def test_a_bad_image_in_the_second_reading_is_counted_not_raised(frames, runs):
+    # The bag read again gives broken images for a third of the survey (a failing disk): the
+    # pass counts them, links what it can and the run finishes.
+    broken = [dataclasses.replace(f, image=np.zeros((0, 0, 3), np.uint8)) if i % 3 == 0 else f
+              for i, f in enumerate(frames)]
+    pipe = _pipeline(4)
+    for f in frames:
+        pipe.process(f)
+    final = pipe.finish(revisit=lambda: iter(broken))
+    stats = pipe.densify_stats
+    assert stats.errors > 0 and stats.linked_pairs < runs[True][0].densify_stats.linked_pairs
+    assert all(c.aligned for c in final.cameras)
 
 
 def test_without_the_images_again_there_is_no_second_pass(frames):
