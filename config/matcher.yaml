@@ -183,6 +183,10 @@ matcher_node:
     smoother.refine_attitude_sigma_scale: 20.0
     # floor of the attitude prior sigma
     smoother.attitude_sigma_min_deg: 0.2
+    # smoother.refine_relative_attitude_sigma_deg (float; see PipelineConfig)
+    smoother.refine_relative_attitude_sigma_deg: 0.5
+    # consecutive images at most this far apart
+    smoother.relative_attitude_max_gap_s: 3.0
     # smoother.landmark_prior_sigma_m (float; see PipelineConfig)
     smoother.landmark_prior_sigma_m: 1000.0
     # largest ray angle of a track to triangulate it

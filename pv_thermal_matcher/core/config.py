@@ -512,6 +512,15 @@ class SmootherConfig:
     attitude_sigma_scale: float = 1.0  # windows
     refine_attitude_sigma_scale: float = 20.0  # global refinement
     attitude_sigma_min_deg: float = 0.2  # floor of the attitude prior sigma
+    # ... but the attitude of consecutive images differs by the sensor's white noise alone
+    # (the bias cancels), so the refinement ties each image's rotation to the next one's by
+    # the priors' relative rotation (Huber, per axis; 0: off). Without it a run of images
+    # can tilt against its neighbours with a matching shift (a nadir camera over flat ground
+    # sees nearly the same image): the dense 1000-image survey's first refinement left images
+    # 304-362 at 3.7 deg median (8 deg max) rotation error and 3.7 m position error, with
+    # 5-13 deg jumps between consecutive images whose priors differ by 0.5 deg (median).
+    refine_relative_attitude_sigma_deg: float = 0.5
+    relative_attitude_max_gap_s: float = 3.0  # consecutive images at most this far apart
     # Weak prior on each tie point: no rank-deficient two-view point. Thousands of them add up,
     # so it must be very weak or they hold the block where it was (they once held it 2 m off).
     landmark_prior_sigma_m: float = 1000.0
@@ -564,8 +573,9 @@ class SmootherConfig:
                      'resection_ransac_px', 'resection_max_offset_m',
                      'resection_max_rotation_deg', 'post_adjustment_min_px',
                      'refine_restart_gnss_rms_m', 'refine_from_priors_above_m',
-                     'refine_restart_attitude_deg'):
+                     'refine_restart_attitude_deg', 'relative_attitude_max_gap_s'):
             check_range(self, name, 0.0, low_open=True)
+        check_range(self, 'refine_relative_attitude_sigma_deg', 0.0, 30.0)
         check_range(self, 'gnss_sigma_scale', 0.1, 100.0)
         check_range(self, 'attitude_sigma_scale', 0.1, 1000.0)
         check_range(self, 'refine_attitude_sigma_scale', 0.1, 1000.0)

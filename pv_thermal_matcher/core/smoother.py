@@ -89,6 +89,15 @@ class SmootherUpdate:
     time_ms: float = 0.0
 
 
+@dataclass(frozen=True)
+class _Priors:
+    """Which prior terms a solve carries beside the GNSS and attitude priors."""
+
+    increments: bool  # GNSS differences of consecutive images (_add_gnss_increments)
+    attitude_scale: float  # times each image's attitude prior sigma
+    relative_attitude_sigma_deg: float = 0.0  # consecutive images' relative rotation (0: none)
+
+
 @dataclass
 class LinkCounts:
     """What :meth:`Smoother.link_pair` did with one pair's ties."""
@@ -527,7 +536,8 @@ class Smoother:
                 mine = mine[:share]
             chosen.update(mine)
         self._solve(free, sorted(chosen), up, wide=wide, max_iterations=cfg.window_max_iterations,
-                    resolve=False, increments=True, attitude_scale=cfg.attitude_sigma_scale)
+                    resolve=False, priors=_Priors(increments=True,
+                                                  attitude_scale=cfg.attitude_sigma_scale))
 
     # ------------------------------------------------------------------------------------------
     # The guided second pass (core.densify): ties between images already in the block
@@ -831,8 +841,10 @@ class Smoother:
         chosen = self._select(tids, per_image)
         free = sorted({ci for tid in chosen for ci in self._tracks[tid].active_cams()})
         self._solve(free, chosen, up, wide=wide, max_iterations=cfg.global_max_iterations,
-                    resolve=True, increments=cfg.gnss_increments_in_refinement,
-                    attitude_scale=cfg.refine_attitude_sigma_scale)
+                    resolve=True, priors=_Priors(
+                        increments=cfg.gnss_increments_in_refinement,
+                        attitude_scale=cfg.refine_attitude_sigma_scale,
+                        relative_attitude_sigma_deg=cfg.refine_relative_attitude_sigma_deg))
         picked = set(chosen)
         rest = [tid for tid in tids if tid not in picked]
         for tid in rest:
@@ -857,8 +869,7 @@ class Smoother:
                 count[cams] += 1
         return sorted(chosen)
 
-    def _build(self, free: list[int], tids: list[int], *, wide: bool, increments: bool,
-               attitude_scale: float
+    def _build(self, free: list[int], tids: list[int], *, wide: bool, priors: _Priors
                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[tuple[int, int]]]:
         cfg = self.config
         graph = gtsam.NonlinearFactorGraph()
@@ -871,12 +882,14 @@ class Smoother:
                              cfg.gnss_sigma_min_m)
             graph.add(gtsam.GPSFactor(X(ci), cam.prior.pose.position_enu_m,
                                       gtsam.noiseModel.Diagonal.Sigmas(sig)))
-            rot_sig = math.radians(max(cam.prior.attitude_sigma_deg * attitude_scale,
+            rot_sig = math.radians(max(cam.prior.attitude_sigma_deg * priors.attitude_scale,
                                        cfg.attitude_sigma_min_deg))
             graph.add(gtsam.PoseRotationPrior3D(X(ci), gtsam.Rot3(cam.prior.pose.enu_from_optical),
                                                 gtsam.noiseModel.Isotropic.Sigma(3, rot_sig)))
-        if increments:
+        if priors.increments:
             self._add_gnss_increments(graph, free, free_set)
+        if priors.relative_attitude_sigma_deg > 0:
+            self._add_relative_attitudes(graph, free, free_set, priors.relative_attitude_sigma_deg)
         noise = self._pixel_noise_wide if wide else self._pixel_noise
         fixed: dict[int, gtsam.PinholeCameraCal3_S2] = {}
         used: list[tuple[int, int]] = []  # (track id, observation index) per projection
@@ -945,14 +958,37 @@ class Smoother:
                     graph.add(gtsam.GPSFactor(X(ci), at + delta if cj < ci else at - delta,
                                               noise))
 
+    def _add_relative_attitudes(self, graph: gtsam.NonlinearFactorGraph, free: list[int],
+                                free_set: set[int], sigma_deg: float) -> None:
+        """Consecutive images (at most ``relative_attitude_max_gap_s`` apart, both free) keep
+        the relative rotation of their attitude priors to ``sigma_deg`` per axis: the sensor's
+        slow bias cancels in the difference, its white noise does not. Huber, so a glitch in
+        the attitude stream (or a gimbal moving at a turn) is outvoted by the tie points. The
+        translation is left free (a sigma of 1 km)."""
+        gap_ns = self.config.relative_attitude_max_gap_s * 1e9
+        huber = gtsam.noiseModel.mEstimator.Huber.Create(1.345)
+        sig = math.radians(sigma_deg)
+        noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([sig, sig, sig, 1e3, 1e3, 1e3])))
+        for ci in free:
+            cj = ci + 1
+            if cj not in free_set:
+                continue
+            a, b = self._cams[ci], self._cams[cj]
+            if b.stamp_ns - a.stamp_ns > gap_ns:
+                continue
+            ra = gtsam.Rot3(a.prior.pose.enu_from_optical)
+            rb = gtsam.Rot3(b.prior.pose.enu_from_optical)
+            graph.add(gtsam.BetweenFactorPose3(X(ci), X(cj),
+                                               gtsam.Pose3(ra.between(rb), np.zeros(3)), noise))
+
     def _optimize(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
-                  max_iterations: int, increments: bool, attitude_scale: float
+                  max_iterations: int, priors: _Priors
                   ) -> tuple[gtsam.Values | None, list[tuple[int, int]]]:
         """LM on the window; variables GTSAM reports as indeterminant are dropped and retried."""
         free, tids = list(free), list(tids)
         for _ in range(8):
-            graph, values, used = self._build(free, tids, wide=wide, increments=increments,
-                                              attitude_scale=attitude_scale)
+            graph, values, used = self._build(free, tids, wide=wide, priors=priors)
             if not used:
                 return None, []
             params = gtsam.LevenbergMarquardtParams()
@@ -977,14 +1013,12 @@ class Smoother:
         return None, []
 
     def _solve(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
-               max_iterations: int, resolve: bool, increments: bool,
-               attitude_scale: float) -> None:
+               max_iterations: int, resolve: bool, priors: _Priors) -> None:
         """Optimise, write back, reject (paper 2.2.3) and, when ``resolve``, solve again without
         the rejected observations. A window does not re-solve: the Cauchy kernel has already
         discounted what is rejected, and the next window adjusts those tie points again."""
         result, used = self._optimize(free, tids, up, wide=wide, max_iterations=max_iterations,
-                                      increments=increments,
-                                      attitude_scale=attitude_scale)
+                                      priors=priors)
         if result is None:
             self._update_aligned(free)
             return
@@ -992,8 +1026,7 @@ class Smoother:
             # Graduated kernel: from the wide solution, again with the real one.
             self._write_back(result, free, used)
             result, used = self._optimize(free, tids, up, wide=False,
-                                          max_iterations=max_iterations, increments=increments,
-                                      attitude_scale=attitude_scale)
+                                          max_iterations=max_iterations, priors=priors)
             if result is None:
                 self._update_aligned(free)
                 return
@@ -1002,8 +1035,7 @@ class Smoother:
         if rejected and resolve:
             # Tie points lost observations: solve once more without them (tie points updated).
             result, used = self._optimize(free, tids, up, wide=False,
-                                          max_iterations=max_iterations, increments=increments,
-                                      attitude_scale=attitude_scale)
+                                          max_iterations=max_iterations, priors=priors)
             if result is not None:
                 self._write_back(result, free, used)
         self._update_aligned(free)

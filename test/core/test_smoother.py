@@ -22,7 +22,9 @@ from synthetic_ties import (  # noqa: E402
     similarity_errors,
 )
 
-CONFIG = SmootherConfig(pixel_sigma_px=0.5)
+# The synthetic priors' attitude noise is white, 1 deg per image: their consecutive images'
+# relative rotation is good to ~1.4 deg, not to the 0.5 deg of a gimbal IMU's.
+CONFIG = SmootherConfig(pixel_sigma_px=0.5, refine_relative_attitude_sigma_deg=1.5)
 
 
 def _run(survey, smoother, skip=()):
@@ -269,7 +271,10 @@ def test_link_pair_merges_extends_and_refuses_contradicting_ties():
     survey = make_survey(strips=2, per_strip=9, turn_images=0, outlier_fraction=0.0, seed=1)
     half = len(survey.images) // 2
     obs = _split_survey(survey, half)
-    sm = Smoother(CONFIG)
+    # Two strips tied by nothing: their relative roll is unobservable, and the relative
+    # attitude term would pin it to the one noisy link between the strips' end images (the
+    # strips then sit 1.2 m apart at this pair instead of the GNSS's decimetres).
+    sm = Smoother(dataclasses.replace(CONFIG, refine_relative_attitude_sigma_deg=0.0))
     for im, o in zip(survey.images, obs):
         sm.add_image(im.stamp_ns, im.prior, survey.intrinsics, o)
     sm.refine()
@@ -315,3 +320,37 @@ def test_link_pair_merges_extends_and_refuses_contradicting_ties():
     merged = [tp for tp in sm.tie_points() if {o.stamp_ns for o in tp.observations} >= {sa, sb}]
     assert len(merged) >= len(common) // 2 and all(tp.position_enu_m is not None
                                                     for tp in merged)
+
+
+def test_refinement_ties_consecutive_rotations_by_their_priors_difference(solved):
+    """``refine_relative_attitude_sigma_deg``: the global solve holds each pair of consecutive
+    images (at most ``relative_attitude_max_gap_s`` apart) to the relative rotation of their
+    attitude priors: one between factor per such pair, no error at the priors, an error that
+    grows with a tilt of one image against the other and is blind to a common rotation."""
+    sm = solved
+    free = list(range(len(sm._cams)))
+    gap_ns = sm.config.relative_attitude_max_gap_s * 1e9
+    expected = sum(sm._cams[i + 1].stamp_ns - sm._cams[i].stamp_ns <= gap_ns
+                   for i in range(len(free) - 1))
+    assert expected >= len(free) - 3
+    graph = gtsam.NonlinearFactorGraph()
+    sm._add_relative_attitudes(graph, free, set(free), 0.5)
+    assert graph.size() == expected
+    priors = gtsam.Values()
+    for i, cam in enumerate(sm._cams):
+        prior = cam.prior.pose
+        priors.insert(gtsam.symbol('x', i), gtsam.Pose3(gtsam.Rot3(prior.enu_from_optical),
+                                                        prior.position_enu_m))
+    assert graph.error(priors) < 0.01  # the translation is held by a 1 km sigma only
+    common, tilted = gtsam.Values(), gtsam.Values()
+    turn = gtsam.Rot3.Rz(math.radians(3.0))
+    for i in range(len(sm._cams)):
+        p = priors.atPose3(gtsam.symbol('x', i))
+        common.insert(gtsam.symbol('x', i),
+                      gtsam.Pose3(turn.compose(p.rotation()), p.translation()))
+        tilt = gtsam.Rot3.Rx(math.radians(2.0)) if i == 4 else gtsam.Rot3()
+        tilted.insert(gtsam.symbol('x', i), gtsam.Pose3(p.rotation().compose(tilt),
+                                                        p.translation() + 3.0))
+    assert graph.error(common) < 0.01
+    assert graph.error(tilted) > 1.0
+
