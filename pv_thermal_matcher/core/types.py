@@ -69,7 +69,7 @@ class TieKind(enum.IntEnum):
     LINE_END = 2
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class Observation:
     """One observation of a track: image stamp and pixel (OpenCV convention)."""
 

@@ -14,7 +14,8 @@ written with enough digits for sub-millimetre positions (1e-10 deg ~ 0.01 mm) an
 from __future__ import annotations
 
 import csv
-from collections.abc import Iterable, Mapping
+from array import array
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -59,7 +60,7 @@ class CameraRow:
         return CameraPose(pos, self.enu_from_optical)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class TieRow:
     """One tie_points.csv row (an observation of a track)."""
 
@@ -87,10 +88,10 @@ def camera_rows(stamps_ns: Iterable[int], poses: Iterable[CameraPose], enu: EnuF
     return rows
 
 
-def tie_rows(tie_points: Iterable[TiePoint]) -> list[TieRow]:
-    """One TieRow per observation of each tie point, in track order."""
-    return [TieRow(tp.track_id, o.stamp_ns, o.u_px, o.v_px)
-            for tp in tie_points for o in tp.observations]
+def tie_rows(tie_points: Iterable[TiePoint]) -> Iterator[TieRow]:
+    """One TieRow per observation of each tie point, in track order (lazily: millions)."""
+    return (TieRow(tp.track_id, o.stamp_ns, o.u_px, o.v_px)
+            for tp in tie_points for o in tp.observations)
 
 
 def write_cameras_csv(path: str | Path, rows: Iterable[CameraRow],
@@ -151,6 +152,25 @@ def read_cameras_csv(path: str | Path) -> list[CameraRow]:
         extra = {k: v for k, v in row.items() if k not in CAMERAS_COLUMNS and k is not None}
         out.append(CameraRow(stamp, *vals, extra=extra))
     return out
+
+
+def read_tie_points_arrays(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A tie_points.csv as arrays (track ids (N,), image stamps (N,), pixels (N, 2)), in file
+    order, without an object per row (millions of them at thousands of images: the report
+    once took 0.7 GB for them); InputError naming the line on bad values."""
+    track, stamp, uv = array('q'), array('q'), array('d')
+    for line, row in _read(path, TIE_POINTS_COLUMNS):
+        try:
+            t, st = int(row['track_id']), int(row['stamp_ns'])
+            u, v = float(row['u_px']), float(row['v_px'])
+        except (TypeError, ValueError) as exc:
+            msg = f'{path}:{line}: bad value ({exc})'
+            raise InputError(msg) from exc
+        track.append(t)
+        stamp.append(st)
+        uv.extend((u, v))
+    return (np.array(track, dtype=np.int64), np.array(stamp, dtype=np.int64),
+            np.array(uv, dtype=np.float64).reshape(-1, 2))
 
 
 def read_tie_points_csv(path: str | Path) -> list[TieRow]:

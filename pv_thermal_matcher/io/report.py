@@ -61,6 +61,7 @@ TIMING_COLUMNS = (
     ('time_smoother_ms', 'smoother'),
 )
 _DPI = 90
+_CHUNK = 200_000  # observations per step of triangulate_tracks
 _MIN_SPREAD = 1.0 - math.cos(math.radians(1.0))
 _FIGSIZE = (7.5, 4.6)
 
@@ -153,7 +154,9 @@ def load_run(run_dir: str | Path, *, intrinsics: CameraIntrinsics | None = None,
              else np.zeros((0, 3)))
     rot = np.array([matrix_from_quaternion_xyzw(q) for q in quat]).reshape(-1, 3, 3)
     tie_path = run_dir / 'tie_points.csv'
-    ties = exports.read_tie_points_csv(tie_path) if tie_path.is_file() else []
+    obs_track, obs_stamp, obs_uv = (exports.read_tie_points_arrays(tie_path) if tie_path.is_file()
+                                    else (np.zeros(0, np.int64), np.zeros(0, np.int64),
+                                          np.zeros((0, 2))))
     if intrinsics is None:
         found = [p for p in (run_dir / 'colmap' / 'cameras.txt', run_dir / 'cameras.txt')
                  if p.is_file()]
@@ -163,9 +166,7 @@ def load_run(run_dir: str | Path, *, intrinsics: CameraIntrinsics | None = None,
     return RunData(
         stamps_ns=stamps, positions_enu_m=pos, rotations=rot, prior_stamps_ns=p_stamps,
         prior_positions_enu_m=p_pos,
-        obs_track=np.array([t.track_id for t in ties], dtype=np.int64),
-        obs_stamp=np.array([t.stamp_ns for t in ties], dtype=np.int64),
-        obs_uv_px=np.array([[t.u_px, t.v_px] for t in ties], dtype=np.float64).reshape(-1, 2),
+        obs_track=obs_track, obs_stamp=obs_stamp, obs_uv_px=obs_uv,
         intrinsics=intrinsics,
         frame_stats=read_frame_stats_csv(stats_path) if stats_path.is_file() else [],
         summary=json.loads(summary_path.read_text()) if summary_path.is_file() else {},
@@ -189,31 +190,35 @@ def triangulate_tracks(run: RunData) -> Triangulation:
         return empty
     ids, inverse, counts = np.unique(track, return_inverse=True, return_counts=True)
     k = run.intrinsics
-    d_cam = np.stack([(uv[:, 0] - k.cx_px) / k.fx_px, (uv[:, 1] - k.cy_px) / k.fy_px,
-                      np.ones(len(uv))], axis=1)
-    d = np.einsum('nij,nj->ni', run.rotations[cam], d_cam)
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    proj = np.eye(3) - d[:, :, None] * d[:, None, :]
+    # In chunks of observations: whole-survey (N, 3, 3) temporaries took 0.7 GB at 3758 images.
+    chunks = [slice(lo, lo + _CHUNK) for lo in range(0, len(track), _CHUNK)]
     a = np.zeros((len(ids), 3, 3))
     b = np.zeros((len(ids), 3))
-    np.add.at(a, inverse, proj)
-    np.add.at(b, inverse, np.einsum('nij,nj->ni', proj, run.positions_enu_m[cam]))
+    for sl in chunks:
+        d_cam = np.stack([(uv[sl, 0] - k.cx_px) / k.fx_px, (uv[sl, 1] - k.cy_px) / k.fy_px,
+                          np.ones(len(uv[sl]))], axis=1)
+        d = np.einsum('nij,nj->ni', run.rotations[cam[sl]], d_cam)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        proj = np.eye(3) - d[:, :, None] * d[:, None, :]
+        np.add.at(a, inverse[sl], proj)
+        np.add.at(b, inverse[sl], np.einsum('nij,nj->ni', proj, run.positions_enu_m[cam[sl]]))
     # The smallest eigenvalue of A measures the ray spread: 1 - cos(angle) for two rays. Below
     # one degree of intersection angle the depth is too uncertain to draw (COLMAP uses 1.5 deg).
     ok = (counts >= 2) & (np.linalg.eigvalsh(a)[:, 0] > _MIN_SPREAD)
     points = np.full((len(ids), 3), np.nan)
     points[ok] = np.linalg.solve(a[ok], b[ok][:, :, None])[:, :, 0]
-    x_cam = np.einsum('nji,nj->ni', run.rotations[cam],
-                      points[inverse] - run.positions_enu_m[cam])
-    in_front = x_cam[:, 2] > 0
+    projected = np.zeros((len(track), 2))
     bad_track = np.zeros(len(ids), dtype=bool)
-    np.logical_or.at(bad_track, inverse, ~in_front)
+    for sl in chunks:
+        x_cam = np.einsum('nji,nj->ni', run.rotations[cam[sl]],
+                          points[inverse[sl]] - run.positions_enu_m[cam[sl]])
+        np.logical_or.at(bad_track, inverse[sl], ~(x_cam[:, 2] > 0))
+        with np.errstate(divide='ignore', invalid='ignore'):
+            projected[sl, 0] = k.fx_px * x_cam[:, 0] / x_cam[:, 2] + k.cx_px
+            projected[sl, 1] = k.fy_px * x_cam[:, 1] / x_cam[:, 2] + k.cy_px
     ok &= ~bad_track
     use = ok[inverse]
-    with np.errstate(divide='ignore', invalid='ignore'):
-        u = k.fx_px * x_cam[:, 0] / x_cam[:, 2] + k.cx_px
-        v = k.fy_px * x_cam[:, 1] / x_cam[:, 2] + k.cy_px
-    residual = np.stack([u, v], axis=1)[use] - uv[use]
+    residual = projected[use] - uv[use]
     return Triangulation(ids[ok], points[ok], counts[ok], residual)
 
 
@@ -428,7 +433,10 @@ def figure_per_image(run: RunData) -> bytes:
         obs = np.array([r['tie_observations'] for r in stats], dtype=float)
         aligned = np.array([bool(r['aligned']) for r in stats])
         turns = np.array([bool(r['strip_end_turn']) for r in stats])
-        axes[0].bar(x, obs, width=1.0, color=np.where(aligned, 'tab:blue', 'tab:red'))
+        # Steps, one artist each (a bar per image and counter was 170 MB at 3758 images).
+        edges = np.arange(len(stats) + 1) - 0.5
+        axes[0].stairs(np.where(aligned, obs, 0.0), edges, fill=True, color='tab:blue')
+        axes[0].stairs(np.where(aligned, 0.0, obs), edges, fill=True, color='tab:red')
         if turns.any():
             axes[0].scatter(x[turns], obs[turns], marker='v', color='k', s=14, zorder=3,
                             label='strip-end turn')
@@ -439,13 +447,14 @@ def figure_per_image(run: RunData) -> bytes:
         for key, label in REJECTION_COLUMNS:
             values = np.array([r[key] for r in stats], dtype=float)
             if values.any():
-                axes[1].bar(x, values, bottom=bottom, width=1.0, label=label)
+                axes[1].stairs(bottom + values, edges, baseline=bottom, fill=True, label=label)
                 bottom += values
         if bottom.any():
             axes[1].legend(fontsize=7, ncol=2)
     else:
         obs_per = np.unique(run.obs_stamp, return_counts=True)[1] if len(run.obs_stamp) else []
-        axes[0].bar(np.arange(len(obs_per)), obs_per, width=1.0, color='tab:blue')
+        axes[0].stairs(np.asarray(obs_per, dtype=float), np.arange(len(obs_per) + 1) - 0.5,
+                       fill=True, color='tab:blue')
         axes[0].set_ylabel('tie observations')
         axes[0].set_title('Per image: tie points (no frame_stats.csv: no rejections)')
     axes[1].set_ylabel('rejected matches')
@@ -462,10 +471,11 @@ def figure_timings(run: RunData) -> bytes | None:
         return None
     fig, axes = plt.subplots(1, 2, figsize=_FIGSIZE, gridspec_kw={'width_ratios': [2.2, 1]})
     x = np.arange(len(stats))
+    edges = np.arange(len(stats) + 1) - 0.5
     bottom = np.zeros(len(stats))
     for key, label in TIMING_COLUMNS:
         values = np.array([r[key] for r in stats], dtype=float)
-        axes[0].bar(x, values, bottom=bottom, width=1.0, label=label)
+        axes[0].stairs(bottom + values, edges, baseline=bottom, fill=True, label=label)
         bottom += values
     total = np.array([r['time_total_ms'] for r in stats], dtype=float)
     axes[0].plot(x, total, color='k', lw=0.6, label='total')
