@@ -213,6 +213,8 @@ matcher_node:
     smoother.global_max_iterations: 40
     # smoother.refine_max_observations (int; see PipelineConfig)
     smoother.refine_max_observations: 200000
+    # ... but every image keeps at least this share of its tracks
+    smoother.refine_min_share: 20
     # smoother.refine_restart_gnss_rms_m (float; see PipelineConfig)
     smoother.refine_restart_gnss_rms_m: 1.0
     # smoother.refine_from_priors_above_m (float; see PipelineConfig)

@@ -122,6 +122,8 @@ class _Run:
         self.images = 0
         self.decode_errors = 0
         self.last_ns = 0
+        self.tie_points_total = 0  # the smoother's counts, kept when finish() has released it
+        self.observations_total = 0
 
     def feed(self, m: Any) -> list[Any]:
         """One bag message -> the frames it completed (decode errors are counted drops)."""
@@ -163,7 +165,7 @@ def _frames_again(bag: Path, sync_config: Any, max_images: int, progress: bool) 
 def _write_exports(out: Path, run: _Run, survey: Any, *, refinement_s: float, truncated: bool,
                    note: str) -> dict[str, Any]:
     from ..io.colmap import write_colmap_text
-    from ..io.exports import camera_rows, tie_rows, write_cameras_csv, write_tie_points_csv
+    from ..io.exports import camera_rows, iter_tie_rows, write_cameras_csv, write_tie_points_csv
     from ..io.frame_stats_csv import write_frame_stats_csv
     from ..io.metashape import write_metashape_reference
     from ..io.report import write_report
@@ -179,15 +181,14 @@ def _write_exports(out: Path, run: _Run, survey: Any, *, refinement_s: float, tr
         stamps = sorted(run.prior_poses)
         write_cameras_csv(out / 'priors.csv', camera_rows(
             stamps, [run.prior_poses[t] for t in stamps], enu))
-    n_ties = write_tie_points_csv(out / 'tie_points.csv', tie_rows(survey.tie_points))
+    n_ties = write_tie_points_csv(out / 'tie_points.csv', iter_tie_rows(survey.tie_points))
     n_img, n_pts = write_colmap_text(out / 'colmap', survey.cameras, survey.tie_points,
                                      run.intrinsics) if run.intrinsics else (0, 0)
     write_frame_stats_csv(out / 'frame_stats.csv', survey.frame_stats)
-    total_obs, _ = run.pipeline.smoother.observation_counts()
     prior_positions = {t: pose.position_enu_m for t, pose in run.prior_poses.items()}
     summary = summarize(survey, prior_positions,
-                        tie_points_total=run.pipeline.smoother.track_count,
-                        observations_total=total_obs, refinement_s=refinement_s,
+                        tie_points_total=run.tie_points_total,
+                        observations_total=run.observations_total, refinement_s=refinement_s,
                         truncated=truncated, note=note)
     write_summary(out, summary)
     print(format_table(summary), file=sys.stderr)
@@ -261,6 +262,9 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
             revisit=lambda: _frames_again(bag, sync_config, max_images, progress))
         refinement_s = time.perf_counter() - t1
         log.write_survey_result(survey, log_time_ns=run.last_ns)
+    run.tie_points_total = run.pipeline.smoother.track_count
+    run.observations_total, _ = run.pipeline.smoother.observation_counts()
+    run.pipeline.release()  # the exports need only the survey
     notes = [f'bag truncated: {reader.error}'] if reader.truncated else []
     ds = run.pipeline.densify_stats
     if ds is not None and ds.skipped:

@@ -536,13 +536,16 @@ class SmootherConfig:
     window_max_iterations: int = 6  # LM iterations of a window
     global_max_iterations: int = 40  # LM iterations of the global refinement
     # Observations in the global LM at most (0: no limit); beyond it each image gets an equal
-    # share from its longest tracks and the rest are triangulated again at the adjusted poses.
+    # share from its longest tracks (the largest share within the limit; the limit was once
+    # only divided by the images, and long tracks took the LM to 333k observations at 1000
+    # images and +1.3 GB at 3758) and the rest are triangulated again at the adjusted poses.
     # Bounds memory (1000 images x 524 observations, all in: 1.8 GB peak); on 118 images a
     # share of 400 of ~800 per image cost 0.066 vs 0.056 deg median rotation error. 200k
     # instead of 400k on the dense 1000-image survey (process_bag): cameras 0.448 vs 0.439 m
     # (3D, after similarity), rotation 0.334 vs 0.335 deg, peak RSS 1.23 GB; at 3758 images
     # peak RSS 2.52 GB (2.98 GB with 400k and the previous front end), refinement 315 s.
     refine_max_observations: int = 200_000
+    refine_min_share: int = 20  # ... but every image keeps at least this share of its tracks
     # refine() restarts from the priors when the solution strays from GNSS by more than this
     # (per-axis RMS after the median offset): 998 images in strips of ~100, window by window,
     # drifted to 2-4 m and LM from there stopped at 1-2 m; from the priors it reached 0.04 m.
@@ -582,7 +585,7 @@ class SmootherConfig:
         check_range(self, 'min_triangulation_angle_deg', 0.0, 45.0)
         for name in ('min_resection_points', 'window_images', 'window_max_tie_points',
                      'window_max_iterations',
-                     'global_max_iterations', 'refine_max_observations',
+                     'global_max_iterations', 'refine_max_observations', 'refine_min_share',
                      'min_aligned_observations', 'post_adjustment_max_rounds'):
             if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int):
                 msg = f'SmootherConfig.{name} must be an integer, got {getattr(self, name)!r}'
@@ -593,6 +596,7 @@ class SmootherConfig:
         check_range(self, 'window_max_iterations', 1, 1000)
         check_range(self, 'global_max_iterations', 0, 10000)
         check_range(self, 'refine_max_observations', 0, 10**9)
+        check_range(self, 'refine_min_share', 1, 10**6)
         check_range(self, 'min_aligned_observations', 1, 10000)
         check_range(self, 'post_adjustment_max_rounds', 0, 100)
         check_bool(self, 'gnss_increments_in_refinement', 'global_refinement')

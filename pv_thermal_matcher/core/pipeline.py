@@ -86,14 +86,24 @@ class Pipeline:
     def __init__(self, config: PipelineConfig = PipelineConfig()) -> None:
         self.config = config
         self.frontend = Frontend(config.frontend)
-        self.smoother = Smoother(
-            config.smoother,
-            post_adjustment_rmse_factor=config.frontend.criteria.post_adjustment_rmse_factor)
+        self.smoother = self._new_smoother()
         self._stats: dict[int, FrameStats] = {}
         self._ground_height_m: float | None = None
         self._ground_updates = 0
         self.errors = 0  # frames that failed and were counted
         self.densify_stats: DensifyStats | None = None  # the second pass, when finish() ran it
+
+    def _new_smoother(self) -> Smoother:
+        return Smoother(self.config.smoother, post_adjustment_rmse_factor=(
+            self.config.frontend.criteria.post_adjustment_rmse_factor))
+
+    def release(self) -> None:
+        """After :meth:`finish`: forget the triangulation (its SurveyResult holds the cameras
+        and tie points) and hand the freed heap back, so exports do not stack on it (at 3758
+        images the smoother's tracks and poses are ~1 GB). Frames processed after this start
+        a new block."""
+        self.smoother = self._new_smoother()
+        release_freed_memory()
 
     @property
     def ground_height_m(self) -> float | None:

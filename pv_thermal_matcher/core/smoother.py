@@ -835,10 +835,9 @@ class Smoother:
         cfg = self.config
         tids = sorted(tid for tid, t in self._tracks.items() if t.point is not None)
         total = sum(sum(self._tracks[tid].active) for tid in tids)
-        per_image = 0
+        chosen = tids
         if cfg.refine_max_observations and total > cfg.refine_max_observations:
-            per_image = max(50, cfg.refine_max_observations // max(1, len(self._cams)))
-        chosen = self._select(tids, per_image)
+            chosen = self._select_within(tids, cfg.refine_max_observations)
         free = sorted({ci for tid in chosen for ci in self._tracks[tid].active_cams()})
         self._solve(free, chosen, up, wide=wide, max_iterations=cfg.global_max_iterations,
                     resolve=True, priors=_Priors(
@@ -856,15 +855,32 @@ class Smoother:
             self._reject(pairs, up)
         self._update_aligned(range(len(self._cams)))
 
-    def _select(self, tids: list[int], per_image: int) -> list[int]:
-        """Tracks, longest first, until every image has ``per_image`` observations (0: all)."""
-        if per_image <= 0:
-            return tids
+    def _select_within(self, tids: list[int], budget: int) -> list[int]:
+        """The largest equal share per image (:meth:`_select`) whose tracks hold at most
+        ``budget`` observations; ``refine_min_share`` when even that share holds more. Long
+        tracks fill an image's share several times over, so a share of budget / images alone
+        overshot it: 333k observations for 200k at 1000 images."""
+        order = sorted(tids, key=lambda j: (-sum(self._tracks[j].active), j))
+        lo = self.config.refine_min_share
+        hi = max(lo, budget // max(1, len(self._cams)))
+        best = self._select(order, lo)
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            chosen = self._select(order, mid)
+            if sum(sum(self._tracks[t].active) for t in chosen) <= budget:
+                lo, best = mid, chosen
+            else:
+                hi = mid - 1
+        return best
+
+    def _select(self, order: list[int], per_image: int) -> list[int]:
+        """Tracks of ``order`` (longest first), each taken while one of its images has fewer
+        than ``per_image`` observations from the tracks taken so far; sorted by id."""
         count = np.zeros(len(self._cams), dtype=np.int64)
         chosen = []
-        for tid in sorted(tids, key=lambda j: (-sum(self._tracks[j].active), j)):
+        for tid in order:
             cams = self._tracks[tid].active_cams()
-            if any(count[c] < per_image for c in cams):
+            if np.any(count[cams] < per_image):
                 chosen.append(tid)
                 count[cams] += 1
         return sorted(chosen)

@@ -88,10 +88,16 @@ def camera_rows(stamps_ns: Iterable[int], poses: Iterable[CameraPose], enu: EnuF
     return rows
 
 
-def tie_rows(tie_points: Iterable[TiePoint]) -> Iterator[TieRow]:
-    """One TieRow per observation of each tie point, in track order (lazily: millions)."""
+def iter_tie_rows(tie_points: Iterable[TiePoint]) -> Iterator[TieRow]:
+    """One TieRow per observation of each tie point, in track order, lazily (millions of them
+    at thousands of images: write them without holding them)."""
     return (TieRow(tp.track_id, o.stamp_ns, o.u_px, o.v_px)
             for tp in tie_points for o in tp.observations)
+
+
+def tie_rows(tie_points: Iterable[TiePoint]) -> list[TieRow]:
+    """:func:`iter_tie_rows` as a list."""
+    return list(iter_tie_rows(tie_points))
 
 
 def write_cameras_csv(path: str | Path, rows: Iterable[CameraRow],

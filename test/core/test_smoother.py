@@ -354,3 +354,30 @@ def test_refinement_ties_consecutive_rotations_by_their_priors_difference(solved
     assert graph.error(common) < 0.01
     assert graph.error(tilted) > 1.0
 
+
+def test_global_solve_keeps_to_its_observation_budget_with_a_share_for_every_image(survey):
+    """Beyond ``refine_max_observations`` the global LM takes each image's longest tracks up to
+    the largest equal share that keeps the whole within the budget; the other tie points are
+    triangulated again at the adjusted poses. Every image keeps a share and is aligned, and
+    the block stays as good as with every tie point in."""
+    full = Smoother(CONFIG)
+    _run(survey, full)
+    full.refine()
+    total, _ = full.observation_counts()
+    budget = total // 4
+    sm = Smoother(dataclasses.replace(CONFIG, refine_max_observations=budget,
+                                      refine_min_share=5))
+    _run(survey, sm)
+    tids = sorted(tid for tid, t in sm._tracks.items() if t.point is not None)
+    chosen = sm._select_within(tids, budget)
+    observations = sum(sum(sm._tracks[t].active) for t in chosen)
+    assert 0.5 * budget < observations <= budget
+    per_image = np.zeros(len(sm._cams), dtype=int)
+    for t in chosen:
+        per_image[sm._tracks[t].active_cams()] += 1
+    assert per_image.min() >= 5
+    sm.refine()
+    assert all(c.aligned for c in sm.camera_estimates())
+    pos, _ = _errors(survey, sm)
+    pos_full, _ = _errors(survey, full)
+    assert np.median(pos) < 1.5 * np.median(pos_full) + 0.01, (pos, pos_full)
