@@ -184,7 +184,7 @@ matcher_node:
     # floor of the attitude prior sigma
     smoother.attitude_sigma_min_deg: 0.2
     # smoother.refine_relative_attitude_sigma_deg (float; see PipelineConfig)
-    smoother.refine_relative_attitude_sigma_deg: 0.5
+    smoother.refine_relative_attitude_sigma_deg: 1.0
     # consecutive images at most this far apart
     smoother.relative_attitude_max_gap_s: 3.0
     # smoother.landmark_prior_sigma_m (float; see PipelineConfig)

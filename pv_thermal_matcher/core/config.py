@@ -519,7 +519,10 @@ class SmootherConfig:
     # sees nearly the same image): the dense 1000-image survey's first refinement left images
     # 304-362 at 3.7 deg median (8 deg max) rotation error and 3.7 m position error, with
     # 5-13 deg jumps between consecutive images whose priors differ by 0.5 deg (median).
-    refine_relative_attitude_sigma_deg: float = 0.5
+    # 1 deg, not the simulator's 0.4 deg of relative noise: as strong, on the dense survey's
+    # first refinement, as 0.5 deg (0.46 m both, 0.69 m without), and on 118 images 0.5 deg
+    # cost 0.029/0.030 -> 0.038/0.036 m (X/Y) where 1 deg gave 0.028/0.026 m.
+    refine_relative_attitude_sigma_deg: float = 1.0
     relative_attitude_max_gap_s: float = 3.0  # consecutive images at most this far apart
     # Weak prior on each tie point: no rank-deficient two-view point. Thousands of them add up,
     # so it must be very weak or they hold the block where it was (they once held it 2 m off).
