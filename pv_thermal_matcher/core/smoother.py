@@ -860,14 +860,15 @@ class Smoother:
         ``budget`` observations; ``refine_min_share`` when even that share holds more. Long
         tracks fill an image's share several times over, so a share of budget / images alone
         overshot it: 333k observations for 200k at 1000 images."""
-        order = sorted(tids, key=lambda j: (-sum(self._tracks[j].active), j))
+        length = {tid: sum(self._tracks[tid].active) for tid in tids}
+        order = sorted(tids, key=lambda j: (-length[j], j))
         lo = self.config.refine_min_share
         hi = max(lo, budget // max(1, len(self._cams)))
         best = self._select(order, lo)
         while lo < hi:
             mid = (lo + hi + 1) // 2
             chosen = self._select(order, mid)
-            if sum(sum(self._tracks[t].active) for t in chosen) <= budget:
+            if sum(length[t] for t in chosen) <= budget:
                 lo, best = mid, chosen
             else:
                 hi = mid - 1

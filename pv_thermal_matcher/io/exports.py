@@ -160,18 +160,24 @@ def read_cameras_csv(path: str | Path) -> list[CameraRow]:
     return out
 
 
+def _tie_values(path: str | Path) -> Iterator[tuple[int, int, float, float]]:
+    """(track_id, stamp_ns, u_px, v_px) per row of a tie_points.csv, in file order;
+    InputError naming the line on bad values."""
+    for line, row in _read(path, TIE_POINTS_COLUMNS):
+        try:
+            yield (int(row['track_id']), int(row['stamp_ns']), float(row['u_px']),
+                   float(row['v_px']))
+        except (TypeError, ValueError) as exc:
+            msg = f'{path}:{line}: bad value ({exc})'
+            raise InputError(msg) from exc
+
+
 def read_tie_points_arrays(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A tie_points.csv as arrays (track ids (N,), image stamps (N,), pixels (N, 2)), in file
     order, without an object per row (millions of them at thousands of images: the report
     once took 0.7 GB for them); InputError naming the line on bad values."""
     track, stamp, uv = array('q'), array('q'), array('d')
-    for line, row in _read(path, TIE_POINTS_COLUMNS):
-        try:
-            t, st = int(row['track_id']), int(row['stamp_ns'])
-            u, v = float(row['u_px']), float(row['v_px'])
-        except (TypeError, ValueError) as exc:
-            msg = f'{path}:{line}: bad value ({exc})'
-            raise InputError(msg) from exc
+    for t, st, u, v in _tie_values(path):
         track.append(t)
         stamp.append(st)
         uv.extend((u, v))
@@ -181,12 +187,4 @@ def read_tie_points_arrays(path: str | Path) -> tuple[np.ndarray, np.ndarray, np
 
 def read_tie_points_csv(path: str | Path) -> list[TieRow]:
     """All rows of a tie_points.csv, in file order; InputError naming the line on bad values."""
-    out = []
-    for line, row in _read(path, TIE_POINTS_COLUMNS):
-        try:
-            out.append(TieRow(int(row['track_id']), int(row['stamp_ns']), float(row['u_px']),
-                              float(row['v_px'])))
-        except (TypeError, ValueError) as exc:
-            msg = f'{path}:{line}: bad value ({exc})'
-            raise InputError(msg) from exc
-    return out
+    return [TieRow(*values) for values in _tie_values(path)]

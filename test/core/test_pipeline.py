@@ -74,6 +74,21 @@ def test_finish_releases_the_matching_window(processed):
                                                         pipe.smoother.tie_points()}
 
 
+def test_release_after_finish_keeps_the_survey_and_forgets_the_block(frames):
+    pipe = Pipeline()
+    for f in frames:
+        pipe.process(f)
+    final = pipe.finish()
+    ids = [tp.track_id for tp in final.tie_points]
+    pipe.release()
+    assert pipe.smoother.image_count == 0 and pipe.smoother.track_count == 0
+    assert [tp.track_id for tp in final.tie_points] == ids and len(ids) > 0
+    # A frame after it starts a new block: no crash, one image, its prior.
+    late = dataclasses.replace(frames[0], stamp_ns=frames[-1].stamp_ns + 10**9)
+    assert pipe.process(late).stats.error == ''
+    assert pipe.smoother.image_count == 1
+
+
 def test_a_bad_frame_is_counted_never_raised(processed):
     pipe, results, _ = processed
     bad = [r for r in results if r.stats.error]

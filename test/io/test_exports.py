@@ -10,7 +10,9 @@ from pv_thermal_matcher.io.exports import (
     CAMERAS_COLUMNS,
     TIE_POINTS_COLUMNS,
     camera_rows,
+    iter_tie_rows,
     read_cameras_csv,
+    read_tie_points_arrays,
     read_tie_points_csv,
     tie_rows,
     write_cameras_csv,
@@ -51,6 +53,13 @@ def test_tie_points_csv_round_trip(tmp_path):
     assert path.read_text().splitlines()[0] == ','.join(TIE_POINTS_COLUMNS)
     assert [(r.track_id, r.stamp_ns, r.u_px, r.v_px) for r in read_tie_points_csv(path)] == [
         (7, 10, 1.25, 2.5), (7, 20, 3.0, 4.0), (8, 20, 100.125, 200.0)]
+    # The lazy rows write the same file; the array reader gives the same values.
+    lazy = tmp_path / 'lazy.csv'
+    assert write_tie_points_csv(lazy, iter_tie_rows(tps)) == 3
+    assert lazy.read_text() == path.read_text()
+    track, stamp, uv = read_tie_points_arrays(path)
+    assert track.tolist() == [7, 7, 8] and stamp.tolist() == [10, 20, 20]
+    assert uv.tolist() == [[1.25, 2.5], [3.0, 4.0], [100.125, 200.0]]
 
 
 def test_bad_files_raise_input_error_naming_the_problem(tmp_path):
@@ -61,5 +70,7 @@ def test_bad_files_raise_input_error_naming_the_problem(tmp_path):
     path.write_text('track_id,stamp_ns,u_px,v_px\n1,2,x,4\n')
     with pytest.raises(InputError, match=':2'):
         read_tie_points_csv(path)
+    with pytest.raises(InputError, match=':2'):
+        read_tie_points_arrays(path)
     with pytest.raises(InputError, match='cannot open'):
         read_cameras_csv(tmp_path / 'none.csv')
