@@ -233,6 +233,14 @@ matcher_node:
     densify.enabled: true
     # a block straying more from the GNSS: no pass
     densify.block_gnss_deviation_max_m: 0.5
+    # densify.detach_runs (bool; see PipelineConfig)
+    densify.detach_runs: true
+    # running median, images each way (flight order)
+    densify.detach_window_images: 30
+    # a module is ~1 m; GNSS increments are decimetres
+    densify.detach_deviation_min_m: 0.6
+    # a break: consecutive deviations differ by this at least
+    densify.detach_step_min_m: 0.5
     # a pair sharing more tracks than this was matched already
     densify.shared_tracks_max: 5
     # new pairs of one image at most, best overlap first

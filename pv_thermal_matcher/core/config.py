@@ -624,6 +624,20 @@ class DensifyConfig:
     # 1000-image dense and utility surveys (the pass improved both), 0.94 m on the 3758-image
     # survey, where it cut pair precision from 97.4 to 91.2 % (cameras the same).
     block_gnss_deviation_max_m: float = 0.5  # a block straying more from the GNSS: no pass
+    # Detached runs, first: the first pass can align a run of images one module off against
+    # everything around it (the run's own ties right, all its ties with the block wrong: on
+    # the 1000-image utility survey 16 consecutive images, 2.9 % of all pairs). The block then
+    # puts the run a module from where the GNSS puts it relative to its neighbours, which GNSS
+    # (a common offset and a slow wander) never does. An image whose block-minus-GNSS offset
+    # (east/north) is off the running median over ``detach_window_images`` each way by
+    # ``detach_deviation_min_m`` or more starts a run, grown over the images next to it off by
+    # half that in the same direction; each run is cut loose (Smoother.detach: its tracks with
+    # the block split), moved by its median deviation back onto the GNSS and matched to the
+    # block again by this pass.
+    detach_runs: bool = True
+    detach_window_images: int = 30  # running median, images each way (flight order)
+    detach_deviation_min_m: float = 0.6  # a module is ~1 m; GNSS increments are decimetres
+    detach_step_min_m: float = 0.5  # a break: consecutive deviations differ by this at least
     # Pairs: overlap >= delta_3 (footprints from the refined poses at each image's tie height),
     # as in the first pass, and not matched there.
     shared_tracks_max: int = 5  # a pair sharing more tracks than this was matched already
@@ -666,6 +680,10 @@ class DensifyConfig:
     def __post_init__(self) -> None:
         check_bool(self, 'enabled')
         check_range(self, 'block_gnss_deviation_max_m', 0.0, 1000.0, low_open=True)
+        check_bool(self, 'detach_runs')
+        check_range(self, 'detach_window_images', 1, 10**6)
+        check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)
+        check_range(self, 'detach_step_min_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'shared_tracks_max', 0, 10**6)
         check_range(self, 'pairs_per_image_max', 0, 1000)
         check_range(self, 'gnss_relative_max_m', 0.0, 1000.0, low_open=True)

@@ -54,6 +54,10 @@ from .types import Frame
 class DensifyStats:
     """What the second pass did (process_bag's summary.json, ``densify``)."""
 
+    detached_runs: int = 0  # runs of images cut loose from the block (detach_runs)
+    detached_images: int = 0
+    detached_tracks_split: int = 0  # tracks split between a detached run and the block
+    detached_dropped: int = 0  # observations left alone by a split (dropped)
     candidate_pairs: int = 0  # planned: overlapping aligned pairs not matched before
     matched_pairs: int = 0  # matched with at least min_ties ties
     rejected_consensus: int = 0  # the block's difference disagrees with the pairs around it
@@ -106,6 +110,72 @@ def _surfaces(smoother: Smoother, poses: Mapping[int, CameraPose], feature_heigh
         surface = float(np.median(ends)) - feature_height_m if len(ends) >= 10 else ground
         out[stamp] = _Surface(ground, max(ground, surface))
     return out
+
+
+def detached_runs(smoother: Smoother, config: DensifyConfig) -> list[dict[int, CameraPose]]:
+    """The runs of aligned images the block puts off the GNSS against their neighbours
+    (``DensifyConfig.detach_*``): per run, image stamp -> its new pose (the run moved by its
+    median deviation back onto the GNSS; a single image from its priors, :func:`_predicted`)."""
+    cams = [c for c in smoother.camera_estimates() if c.aligned]
+    cams.sort(key=lambda c: c.stamp_ns)
+    if len(cams) < 3:
+        return []
+    offset = np.array([(c.pose.position_enu_m - smoother.prior(c.stamp_ns).pose.position_enu_m)
+                       [:2] for c in cams])
+    w = config.detach_window_images
+    median = np.array([np.median(offset[max(0, i - w):i + w + 1], axis=0)
+                       for i in range(len(cams))])
+    dev = offset - median
+    size = np.linalg.norm(dev, axis=1)
+    seed = size >= config.detach_deviation_min_m
+    # A break between two consecutive images: their deviations differ by
+    # ``detach_step_min_m`` (the GNSS increment of a second is good to a decimetre or two; a
+    # drag of the block by the run is smooth, a module is a step).
+    step = np.linalg.norm(np.diff(dev, axis=0), axis=1) >= config.detach_step_min_m
+    half = size >= 0.5 * config.detach_deviation_min_m
+    runs: list[dict[int, CameraPose]] = []
+    i = floor = 0
+    while i < len(cams):
+        if not seed[i]:
+            i += 1
+            continue
+        lo, hi = i, i
+        # Out from the seeds over the images at least half as far off, up to the breaks: a
+        # run is bounded by a break on both sides, else it is a drag (the flight's first
+        # images are pulled along by a run near them, smoothly).
+        while lo > floor and not step[lo - 1] and half[lo - 1]:
+            lo -= 1
+        while hi + 1 < len(cams) and not step[hi] and (half[hi + 1] or seed[hi + 1]):
+            hi += 1
+        bounded = lo > 0 and step[lo - 1] and hi < len(cams) - 1 and step[hi]
+        i = floor = hi + 1
+        if not bounded or hi - lo + 1 > 2 * w:
+            continue
+        if lo == hi:
+            runs.append({cams[lo].stamp_ns: _predicted(smoother, cams[lo], median[lo],
+                                                       cams[lo - 1])})
+            continue
+        # A longer run moves as one body by its median deviation (its own ties hold it
+        # together; poses predicted image by image from the priors lost that: 1000-image
+        # utility survey 0.49 m after the final refinement instead of 0.23 m).
+        shift = -np.median(dev[lo:hi + 1], axis=0)
+        runs.append({cams[k].stamp_ns: CameraPose(
+            cams[k].pose.position_enu_m + np.array([shift[0], shift[1], 0.0]),
+            cams[k].pose.enu_from_optical) for k in range(lo, hi + 1)})
+    return runs
+
+
+def _predicted(smoother: Smoother, cam, offset_en_m: np.ndarray, anchor) -> CameraPose:
+    """A detached single image's pose from the priors and the block around it: its GNSS
+    position moved by the block's local offset from the GNSS (the running median), its
+    attitude prior turned by the attitude bias the block found for the image before it
+    (``anchor``; the bias is slow, the image's own attitude leans into the module)."""
+    prior = smoother.prior(cam.stamp_ns).pose
+    anchor_prior = smoother.prior(anchor.stamp_ns).pose
+    bias = anchor.pose.enu_from_optical @ anchor_prior.enu_from_optical.T
+    position = prior.position_enu_m + np.array([offset_en_m[0], offset_en_m[1], 0.0])
+    position[2] = cam.pose.position_enu_m[2]
+    return CameraPose(position, bias @ prior.enu_from_optical)
 
 
 def _agrees_with_gnss(smoother: Smoother, poses: Mapping[int, CameraPose], a: int, b: int,
@@ -172,12 +242,22 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     flags of the first pass. Never raises for a bad image or pair: counted in ``errors``."""
     t0 = clock()
     stats = DensifyStats()
+    moved: dict[int, CameraPose] = {}  # detached images: their shifted poses
+    if config.detach_runs and smoother.gnss_deviation_rms_m() <= \
+            config.block_gnss_deviation_max_m:
+        runs = detached_runs(smoother, config)
+        moved = {stamp: pose for run in runs for stamp, pose in run.items()}
+        if moved:
+            counts = smoother.detach(moved)
+            stats.detached_runs, stats.detached_images = len(runs), counts.images
+            stats.detached_tracks_split, stats.detached_dropped = counts.split, counts.dropped
     deviation = smoother.gnss_deviation_rms_m()
     if deviation > config.block_gnss_deviation_max_m:
         stats.skipped = (f'the refined block strays {deviation:.2f} m from the GNSS track '
                          f'(> block_gnss_deviation_max_m {config.block_gnss_deviation_max_m})')
         return stats
     poses = {c.stamp_ns: c.pose for c in smoother.camera_estimates() if c.aligned}
+    poses.update(moved)  # a detached image left with no track of its own is matched too
     fh = frontend.config.matching.feature_height_m
     surfaces = _surfaces(smoother, poses, fh, ground_height_m, config.ground_cell_m)
     pairs = plan_pairs(smoother, poses, surfaces, config, overlap_min)

@@ -43,7 +43,7 @@ import math
 import re
 import time
 from array import array
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -113,6 +113,15 @@ class LinkCounts:
     rejected: bool = False  # too many conflicts, or the median too large: nothing linked
 
 
+@dataclass
+class DetachCounts:
+    """What :meth:`Smoother.detach` did."""
+
+    images: int = 0  # images cut loose and moved
+    split: int = 0  # tracks split between them and the rest
+    dropped: int = 0  # observations left alone on their side of a split (dropped)
+
+
 class _Camera:
     __slots__ = ('stamp_ns', 'prior', 'intrinsics', 'cal', 'pose', 'aligned', 'tracks')
 
@@ -159,6 +168,14 @@ class _Track:
 
     def activate_all(self) -> None:
         self.active = bytearray(b'\x01') * len(self.cams)
+
+    def subset(self, ks: list[int]) -> _Track:
+        """A new track (no point) with these observations, their active flags kept."""
+        out = _Track(self.kind)
+        for k in ks:
+            out.add(self.cams[k], self.uv_at(k), self.raw_at(k))
+        out.active = bytearray(self.active[k] for k in ks)
+        return out
 
     def active_cams(self) -> list[int]:
         return [c for c, a in zip(self.cams, self.active) if a]
@@ -754,6 +771,56 @@ class Smoother:
             tracks[tracks.index(gone)] = keep
         tk.point = None
         self._merged_into[gone] = keep
+
+    def detach(self, poses: Mapping[int, CameraPose]) -> DetachCounts:
+        """Cut a set of images loose from the rest of the block and give them new poses.
+
+        ``poses``: per image stamp, its new pose. Every track seen both by these images and
+        by others is split in two: the others keep it, the cut images' observations form a
+        new track (dropped when only one is left; its feature may be linked again). Both
+        sides are triangulated again at the current poses and the images' aligned flags
+        follow; a cut image left with no track of its own keeps the new pose (the start of
+        its next solve once it is linked again), not its prior. Used on a run of images
+        aligned one module off against the block (core.densify): their ties with the block
+        are all wrong, their ties among themselves right."""
+        cut = {self._index[s]: _pose3(p) for s, p in poses.items() if s in self._index}
+        counts = DetachCounts(images=len(cut))
+        if not cut:
+            return counts
+        if self._next_track is None:
+            self._next_track = max(self._tracks, default=-1) + 1
+        for ci, pose in cut.items():
+            self._cams[ci].pose = pose
+        touched: list[int] = []
+        for tid in sorted({tid for ci in cut for tid in self._cams[ci].tracks}):
+            t = self._tracks[tid]
+            inside = [k for k, c in enumerate(t.cams) if c in cut]
+            if len(inside) == len(t.cams):
+                t.point = None
+                touched.append(tid)
+                continue
+            outside = [k for k, c in enumerate(t.cams) if c not in cut]
+            self._tracks[tid] = t.subset(outside)
+            touched.append(tid)
+            counts.split += 1
+            if len(inside) >= 2:
+                new = self._next_track
+                self._next_track += 1
+                self._tracks[new] = t.subset(inside)
+                touched.append(new)
+                for k in inside:
+                    tracks = self._cams[t.cams[k]].tracks
+                    tracks[tracks.index(tid)] = new
+            else:
+                for k in inside:
+                    self._cams[t.cams[k]].tracks.remove(tid)
+                counts.dropped += len(inside)
+        self.release_pixel_index()
+        self._triangulate(touched, SmootherUpdate())
+        self._update_aligned(range(len(self._cams)))
+        for ci, pose in cut.items():
+            self._cams[ci].pose = pose
+        return counts
 
     def refine(self) -> SmootherUpdate:
         """Global batch LM over every image, from the incremental solution, with the

@@ -8,16 +8,23 @@ are right, and tie the strips together.
 
 import dataclasses
 import itertools
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from pv_thermal_matcher.core.config import DensifyConfig, replace
+from pv_thermal_matcher.core.config import DensifyConfig, SmootherConfig, replace
+from pv_thermal_matcher.core.densify import detached_runs
 from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
+from pv_thermal_matcher.core.smoother import Smoother
 from pv_thermal_matcher.io.exports import tie_rows
 from pv_thermal_matcher.sim.evaluate import camera_errors, tie_point_metrics
 from pv_thermal_matcher.sim.flight import FlightConfig
 from pv_thermal_matcher.sim.survey import SurveyConfig, simulate
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / 'bench'))
+from synthetic_ties import make_survey  # noqa: E402
 
 SURVEY = SurveyConfig(seed=3, flight=FlightConfig(strips=3, images_per_strip=9, turn_images=1))
 
@@ -68,6 +75,7 @@ def test_second_pass_ties_the_strips_the_window_never_paired(runs, survey):
     stats = pipe.densify_stats
     assert runs[False][0].densify_stats is None
     assert stats.candidate_pairs >= 6 and stats.linked_pairs >= 6 and stats.errors == 0
+    assert stats.detached_runs == 0  # nothing aligned on a repetition to cut loose here
     assert stats.merged > 0  # the same ground point reached from two strips is one track
     before = _cross_strip_pairs(survey.truth, off.tie_points)
     after = _cross_strip_pairs(survey.truth, on.tie_points)
@@ -120,3 +128,52 @@ def test_without_the_images_again_there_is_no_second_pass(frames):
         pipe.process(f)
     pipe.finish()
     assert pipe.densify_stats is None
+
+
+def _relative_errors_m(smoother, survey, run, around):
+    """Per (run image, image around it): east/north error of their relative position."""
+    est = {e.stamp_ns: e.pose.position_enu_m for e in smoother.camera_estimates()}
+    out = []
+    for i in run:
+        for j in around:
+            a, b = survey.images[i], survey.images[j]
+            d = (est[a.stamp_ns] - est[b.stamp_ns]) - (a.truth.position_enu_m
+                                                        - b.truth.position_enu_m)
+            out.append(float(np.linalg.norm(d[:2])))
+    return np.array(out)
+
+
+def test_a_run_aligned_one_module_off_is_found_cut_loose_and_put_back_on_the_gnss():
+    # Synthetic tie points from known geometry; five consecutive images in the middle of the
+    # first strip see every tie 28 px (a module at 40 m) off, as when the first pass aligned
+    # them one module off against everything around them: right among themselves, wrong
+    # with every other image.
+    survey = make_survey(strips=2, per_strip=25, turn_images=0, outlier_fraction=0.0, seed=5)
+    config = SmootherConfig(pixel_sigma_px=0.5, refine_relative_attitude_sigma_deg=1.5)
+    order = {im.stamp_ns: i for i, im in enumerate(survey.images)}
+    run = range(8, 13)
+    stamps = {survey.images[i].stamp_ns for i in run}
+    for shift_px, expected in ((0.0, []), (28.0, [list(run)])):
+        sm = Smoother(config)
+        for im in survey.images:
+            sm.add_image(im.stamp_ns, im.prior, survey.intrinsics,
+                         [dataclasses.replace(o, u_px=o.u_px + shift_px)
+                          if o.stamp_ns in stamps else o for o in im.observations])
+        sm.refine()
+        found = detached_runs(sm, DensifyConfig())
+        assert [sorted(order[s] for s in r) for r in found] == expected
+    before = _relative_errors_m(sm, survey, run, (7, 13))
+    assert before.min() > 0.5  # the block holds the run a module off its neighbours
+    assert sm.detach({12345: survey.images[0].prior.pose}).images == 0  # unknown: ignored
+    counts = sm.detach(found[0])
+    assert counts.images == len(run) and counts.split > 100 and counts.dropped > 0
+    # No track is seen both by the run and by the rest any more; the run keeps its own.
+    mixed = [tp for tp in sm.tie_points()
+             if 0 < len({o.stamp_ns for o in tp.observations} & stamps)
+             < len({o.stamp_ns for o in tp.observations})]
+    assert not mixed
+    assert all(c.aligned for c in sm.camera_estimates())
+    sm.refine()
+    after = _relative_errors_m(sm, survey, run, (7, 13))
+    assert np.median(after) < 0.3 and np.median(after) < 0.5 * np.median(before), (before, after)
+    assert all(c.aligned for c in sm.camera_estimates())
