@@ -12,8 +12,13 @@ After the global refinement the poses predict a pair to decimetres (the GNSS pre
 metres, more than a panel module), so those pairs can be matched now with a search that stays
 inside one module. This pass:
 
-0. runs only when the refined block follows the GNSS track (``block_gnss_deviation_max_m``):
-   a block bent or broken by a metre predicts no better than the repetition it must resolve;
+0. cuts loose the detached runs (:func:`detached_runs`, ``detach_*``): runs of images the
+   first pass aligned one module off against the block, their tracks with the block split
+   (``Smoother.detach``) and the run moved back onto the GNSS; the caller refines again even
+   when nothing is linked below. The detector is local (a running median), so it runs on any
+   block; the matching below runs only when the block then follows the GNSS track
+   (``block_gnss_deviation_max_m``): a block bent or broken by a metre predicts no better
+   than the repetition it must resolve;
 1. plans the pairs: aligned images whose footprints (refined poses, each image's own tie
    height) overlap by delta_3 and that share at most ``shared_tracks_max`` tracks (not matched
    before), best overlap first, at most ``pairs_per_image_max`` new pairs per image;
@@ -243,8 +248,7 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     t0 = clock()
     stats = DensifyStats()
     moved: dict[int, CameraPose] = {}  # detached images: their shifted poses
-    if config.detach_runs and smoother.gnss_deviation_rms_m() <= \
-            config.block_gnss_deviation_max_m:
+    if config.detach_runs:
         runs = detached_runs(smoother, config)
         moved = {stamp: pose for run in runs for stamp, pose in run.items()}
         if moved:

@@ -199,7 +199,7 @@ class Pipeline:
             release_freed_memory()  # the LM's freed GBs, before the exports allocate
             if revisit is not None and cfg.densify.enabled:
                 self.densify_stats = self._densify(revisit())
-                if self.densify_stats.linked_pairs:
+                if self.densify_stats.linked_pairs or self.densify_stats.detached_images:
                     up = self.smoother.refine()
                     release_freed_memory()
             # The global solution judges every observation again: its counts replace the
