@@ -241,6 +241,8 @@ matcher_node:
     densify.detach_deviation_min_m: 0.6
     # a break: consecutive deviations differ by this at least
     densify.detach_step_min_m: 0.5
+    # densify.match_unaligned (bool; see PipelineConfig)
+    densify.match_unaligned: true
     # a pair sharing more tracks than this was matched already
     densify.shared_tracks_max: 5
     # new pairs of one image at most, best overlap first

@@ -638,6 +638,11 @@ class DensifyConfig:
     detach_window_images: int = 30  # running median, images each way (flight order)
     detach_deviation_min_m: float = 0.6  # a module is ~1 m; GNSS increments are decimetres
     detach_step_min_m: float = 0.5  # a break: consecutive deviations differ by this at least
+    # The images the first pass left unaligned get a pose from their priors and the aligned
+    # images around them (the block's local offset from the GNSS and attitude bias), and their
+    # pairs are planned like any other (dense 1000-image survey: images 0 and 999, low
+    # texture, no pair matched in the first pass).
+    match_unaligned: bool = True
     # Pairs: overlap >= delta_3 (footprints from the refined poses at each image's tie height),
     # as in the first pass, and not matched there.
     shared_tracks_max: int = 5  # a pair sharing more tracks than this was matched already
@@ -680,7 +685,7 @@ class DensifyConfig:
     def __post_init__(self) -> None:
         check_bool(self, 'enabled')
         check_range(self, 'block_gnss_deviation_max_m', 0.0, 1000.0, low_open=True)
-        check_bool(self, 'detach_runs')
+        check_bool(self, 'detach_runs', 'match_unaligned')
         check_range(self, 'detach_window_images', 1, 10**6)
         check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'detach_step_min_m', 0.0, 1000.0, low_open=True)

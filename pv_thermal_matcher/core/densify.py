@@ -42,9 +42,10 @@ The caller refines the block again afterwards (``Pipeline.finish``).
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .config import DensifyConfig
@@ -63,6 +64,7 @@ class DensifyStats:
     detached_images: int = 0
     detached_tracks_split: int = 0  # tracks split between a detached run and the block
     detached_dropped: int = 0  # observations left alone by a split (dropped)
+    unaligned_predicted: int = 0  # unaligned images given a pose from the block (match_unaligned)
     candidate_pairs: int = 0  # planned: overlapping aligned pairs not matched before
     matched_pairs: int = 0  # matched with at least min_ties ties
     rejected_consensus: int = 0  # the block's difference disagrees with the pairs around it
@@ -157,8 +159,13 @@ def detached_runs(smoother: Smoother, config: DensifyConfig) -> list[dict[int, C
         if not bounded or hi - lo + 1 > 2 * w:
             continue
         if lo == hi:
-            runs.append({cams[lo].stamp_ns: _predicted(smoother, cams[lo], median[lo],
-                                                       cams[lo - 1])})
+            stamp = cams[lo].stamp_ns
+            up = cams[lo].pose.position_enu_m[2] - smoother.prior(stamp).pose.position_enu_m[2]
+            # The attitude bias of the image before it: on the dense 1000-image survey's
+            # checkpoint the median bias around it gave 0.31 m after the final refinement
+            # instead of 0.24 m (images near two detached singles pulled off by metres).
+            runs.append({stamp: _predicted(smoother, stamp, np.array([*median[lo], up]),
+                                           _attitude_bias(smoother, [cams[lo - 1]]))})
             continue
         # A longer run moves as one body by its median deviation (its own ties hold it
         # together; poses predicted image by image from the priors lost that: 1000-image
@@ -170,17 +177,52 @@ def detached_runs(smoother: Smoother, config: DensifyConfig) -> list[dict[int, C
     return runs
 
 
-def _predicted(smoother: Smoother, cam, offset_en_m: np.ndarray, anchor) -> CameraPose:
-    """A detached single image's pose from the priors and the block around it: its GNSS
-    position moved by the block's local offset from the GNSS (the running median), its
-    attitude prior turned by the attitude bias the block found for the image before it
-    (``anchor``; the bias is slow, the image's own attitude leans into the module)."""
-    prior = smoother.prior(cam.stamp_ns).pose
-    anchor_prior = smoother.prior(anchor.stamp_ns).pose
-    bias = anchor.pose.enu_from_optical @ anchor_prior.enu_from_optical.T
-    position = prior.position_enu_m + np.array([offset_en_m[0], offset_en_m[1], 0.0])
-    position[2] = cam.pose.position_enu_m[2]
-    return CameraPose(position, bias @ prior.enu_from_optical)
+def _attitude_bias(smoother: Smoother, cams: Sequence) -> np.ndarray:
+    """The block's rotation of the attitude priors over these aligned camera estimates: the
+    component-wise median of their rotation vectors (block times prior transposed); the bias
+    is slow, the median drops each image's own noise."""
+    vecs = [cv2.Rodrigues(c.pose.enu_from_optical
+                          @ smoother.prior(c.stamp_ns).pose.enu_from_optical.T)[0].ravel()
+            for c in cams]
+    return cv2.Rodrigues(np.median(np.array(vecs), axis=0))[0] if vecs else np.eye(3)
+
+
+def _predicted(smoother: Smoother, stamp_ns: int, offset_enu_m: np.ndarray,
+               bias: np.ndarray) -> CameraPose:
+    """An image's pose from its priors and the block around it: its GNSS position moved by
+    the block's local offset from the GNSS (``offset_enu_m``), its attitude prior turned by
+    the block's local attitude bias (:func:`_attitude_bias`; a detached image's own attitude
+    leans into the module)."""
+    prior = smoother.prior(stamp_ns).pose
+    return CameraPose(prior.position_enu_m + offset_enu_m, bias @ prior.enu_from_optical)
+
+
+def unaligned_predictions(smoother: Smoother, config: DensifyConfig) -> dict[int, CameraPose]:
+    """The images the first pass left unaligned (no pair matched, or every tie rejected),
+    each with a pose predicted from its priors and the aligned images nearest in flight order
+    (:func:`_predicted`; the block's offset from the GNSS: the median over
+    ``detach_window_images`` each way), so the second pass can try their pairs from the block
+    (``DensifyConfig.match_unaligned``)."""
+    cams = sorted(smoother.camera_estimates(), key=lambda c: c.stamp_ns)
+    aligned = [c for c in cams if c.aligned]
+    if not aligned or len(aligned) == len(cams):
+        return {}
+    stamps = np.array([c.stamp_ns for c in aligned], dtype=np.int64)
+    offset = np.array([c.pose.position_enu_m - smoother.prior(c.stamp_ns).pose.position_enu_m
+                       for c in aligned])
+    w = config.detach_window_images
+    out = {}
+    for cam in cams:
+        if cam.aligned:
+            continue
+        k = int(np.searchsorted(stamps, cam.stamp_ns))
+        near = min((j for j in (k - 1, k) if 0 <= j < len(aligned)),
+                   key=lambda j: abs(int(stamps[j]) - cam.stamp_ns))
+        around = offset[max(0, near - w):near + w + 1]
+        out[cam.stamp_ns] = _predicted(smoother, cam.stamp_ns, np.median(around, axis=0),
+                                       _attitude_bias(smoother, aligned[max(0, near - w):
+                                                                        near + w + 1]))
+    return out
 
 
 def _agrees_with_gnss(smoother: Smoother, poses: Mapping[int, CameraPose], a: int, b: int,
@@ -247,14 +289,17 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     flags of the first pass. Never raises for a bad image or pair: counted in ``errors``."""
     t0 = clock()
     stats = DensifyStats()
-    moved: dict[int, CameraPose] = {}  # detached images: their shifted poses
-    if config.detach_runs:
-        runs = detached_runs(smoother, config)
-        moved = {stamp: pose for run in runs for stamp, pose in run.items()}
-        if moved:
-            counts = smoother.detach(moved)
-            stats.detached_runs, stats.detached_images = len(runs), counts.images
-            stats.detached_tracks_split, stats.detached_dropped = counts.split, counts.dropped
+    runs = detached_runs(smoother, config) if config.detach_runs else []
+    moved = {stamp: pose for run in runs for stamp, pose in run.items()}
+    lost = unaligned_predictions(smoother, config) if config.match_unaligned else {}
+    if moved or lost:
+        # An unaligned image's own observations were all rejected or never triangulated:
+        # cut too, so the next refinement does not judge them again.
+        counts = smoother.detach({**lost, **moved})
+        stats.detached_runs, stats.detached_images = len(runs), len(moved)
+        stats.unaligned_predicted = len(lost)
+        stats.detached_tracks_split, stats.detached_dropped = counts.split, counts.dropped
+        moved.update(lost)
     deviation = smoother.gnss_deviation_rms_m()
     if deviation > config.block_gnss_deviation_max_m:
         stats.skipped = (f'the refined block strays {deviation:.2f} m from the GNSS track '

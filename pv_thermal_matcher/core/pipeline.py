@@ -199,7 +199,8 @@ class Pipeline:
             release_freed_memory()  # the LM's freed GBs, before the exports allocate
             if revisit is not None and cfg.densify.enabled:
                 self.densify_stats = self._densify(revisit())
-                if self.densify_stats.linked_pairs or self.densify_stats.detached_images:
+                ds = self.densify_stats
+                if ds.linked_pairs or ds.detached_images or ds.unaligned_predicted:
                     up = self.smoother.refine()
                     release_freed_memory()
             # The global solution judges every observation again: its counts replace the

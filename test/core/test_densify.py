@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from pv_thermal_matcher.core.config import DensifyConfig, SmootherConfig, replace
-from pv_thermal_matcher.core.densify import detached_runs
+from pv_thermal_matcher.core.densify import detached_runs, unaligned_predictions
+from pv_thermal_matcher.core.geometry import rotation_angle_deg
 from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
 from pv_thermal_matcher.core.smoother import Smoother
 from pv_thermal_matcher.io.exports import tie_rows
@@ -177,3 +178,31 @@ def test_a_run_aligned_one_module_off_is_found_cut_loose_and_put_back_on_the_gns
     after = _relative_errors_m(sm, survey, run, (7, 13))
     assert np.median(after) < 0.3 and np.median(after) < 0.5 * np.median(before), (before, after)
     assert all(c.aligned for c in sm.camera_estimates())
+
+
+def test_an_unaligned_image_is_predicted_from_its_priors_and_the_block_around_it():
+    # One image of the synthetic survey has no tie points: it keeps its prior, whose GNSS
+    # carries the survey's common offset (metres), and is not aligned. Its predicted pose
+    # takes the block's local offset from the GNSS and attitude bias instead.
+    survey = make_survey(strips=2, per_strip=25, turn_images=0, outlier_fraction=0.0, seed=5)
+    config = SmootherConfig(pixel_sigma_px=0.5, refine_relative_attitude_sigma_deg=1.5)
+    lost = survey.images[10].stamp_ns
+    sm = Smoother(config)
+    for im in survey.images:
+        sm.add_image(im.stamp_ns, im.prior, survey.intrinsics,
+                     [o for o in im.observations if o.stamp_ns != lost])
+    sm.refine()
+    predicted = unaligned_predictions(sm, DensifyConfig())
+    assert list(predicted) == [lost]
+    est = {e.stamp_ns: e.pose for e in sm.camera_estimates()}
+    im, near = survey.images[10], survey.images[9]
+    true_rel = im.truth.position_enu_m - near.truth.position_enu_m
+    prior_err = np.linalg.norm(im.prior.pose.position_enu_m - est[near.stamp_ns].position_enu_m
+                               - true_rel)
+    pred_err = np.linalg.norm(predicted[lost].position_enu_m - est[near.stamp_ns].position_enu_m
+                              - true_rel)
+    # The attitude: the block removed the priors' slow bias; the prediction takes it off too.
+    rot = {name: rotation_angle_deg(pose.enu_from_optical, im.truth.enu_from_optical)
+           for name, pose in (('prior', im.prior.pose), ('predicted', predicted[lost]))}
+    assert pred_err < prior_err and pred_err < 0.3, (prior_err, pred_err)
+    assert rot['predicted'] < rot['prior'], rot
