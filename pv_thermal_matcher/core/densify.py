@@ -83,6 +83,12 @@ class DensifyStats:
     time_s: float = 0.0
     skipped: str = ''  # why the pass did not run (the block too far from the GNSS)
 
+    @property
+    def changed_block(self) -> bool:
+        """Did the pass change the tracks (cut images loose, linked pairs)? Then the block is
+        refined again."""
+        return bool(self.linked_pairs or self.detached_images or self.unaligned_predicted)
+
     def as_dict(self) -> dict[str, float | str]:
         return dict(self.__dict__)
 
@@ -122,13 +128,11 @@ def _surfaces(smoother: Smoother, poses: Mapping[int, CameraPose], feature_heigh
 def detached_runs(smoother: Smoother, config: DensifyConfig) -> list[dict[int, CameraPose]]:
     """The runs of aligned images the block puts off the GNSS against their neighbours
     (``DensifyConfig.detach_*``): per run, image stamp -> its new pose (the run moved by its
-    median deviation back onto the GNSS; a single image from its priors, :func:`_predicted`)."""
-    cams = [c for c in smoother.camera_estimates() if c.aligned]
-    cams.sort(key=lambda c: c.stamp_ns)
+    median deviation back onto the GNSS)."""
+    cams, offset = _block_offsets(smoother)
     if len(cams) < 3:
         return []
-    offset = np.array([(c.pose.position_enu_m - smoother.prior(c.stamp_ns).pose.position_enu_m)
-                       [:2] for c in cams])
+    offset = offset[:, :2]
     w = config.detach_window_images
     median = np.array([np.median(offset[max(0, i - w):i + w + 1], axis=0)
                        for i in range(len(cams))])
@@ -158,23 +162,29 @@ def detached_runs(smoother: Smoother, config: DensifyConfig) -> list[dict[int, C
         i = floor = hi + 1
         if not bounded or hi - lo + 1 > 2 * w:
             continue
-        if lo == hi:
-            stamp = cams[lo].stamp_ns
-            up = cams[lo].pose.position_enu_m[2] - smoother.prior(stamp).pose.position_enu_m[2]
-            # The attitude bias of the image before it: on the dense 1000-image survey's
-            # checkpoint the median bias around it gave 0.31 m after the final refinement
-            # instead of 0.24 m (images near two detached singles pulled off by metres).
-            runs.append({stamp: _predicted(smoother, stamp, np.array([*median[lo], up]),
-                                           _attitude_bias(smoother, [cams[lo - 1]]))})
-            continue
-        # A longer run moves as one body by its median deviation (its own ties hold it
-        # together; poses predicted image by image from the priors lost that: 1000-image
-        # utility survey 0.49 m after the final refinement instead of 0.23 m).
-        shift = -np.median(dev[lo:hi + 1], axis=0)
+        # The run moves as one body by its median deviation (its own ties hold it together;
+        # poses predicted image by image from the priors lost that: 1000-image utility
+        # survey 0.49 m after the final refinement instead of 0.23 m). A single image, held
+        # by nothing of its own, also takes its attitude prior turned by the bias of the
+        # image before it (the median bias around it: 0.31 m instead of 0.24 m on the dense
+        # survey's checkpoint, images near two detached singles pulled off by metres).
+        shift = np.array([*-np.median(dev[lo:hi + 1], axis=0), 0.0])
+        bias = _attitude_bias(smoother, [cams[lo - 1]]) if lo == hi else None
         runs.append({cams[k].stamp_ns: CameraPose(
-            cams[k].pose.position_enu_m + np.array([shift[0], shift[1], 0.0]),
-            cams[k].pose.enu_from_optical) for k in range(lo, hi + 1)})
+            cams[k].pose.position_enu_m + shift, cams[k].pose.enu_from_optical if bias is None
+            else bias @ smoother.prior(cams[k].stamp_ns).pose.enu_from_optical)
+            for k in range(lo, hi + 1)})
     return runs
+
+
+def _block_offsets(smoother: Smoother) -> tuple[list, np.ndarray]:
+    """The aligned camera estimates in flight order and the block's offset from the GNSS at
+    each (estimate minus prior position, (N, 3) ENU m)."""
+    cams = sorted((c for c in smoother.camera_estimates() if c.aligned),
+                  key=lambda c: c.stamp_ns)
+    offset = np.array([c.pose.position_enu_m - smoother.prior(c.stamp_ns).pose.position_enu_m
+                       for c in cams]).reshape(-1, 3)
+    return cams, offset
 
 
 def _attitude_bias(smoother: Smoother, cams: Sequence) -> np.ndarray:
@@ -187,41 +197,28 @@ def _attitude_bias(smoother: Smoother, cams: Sequence) -> np.ndarray:
     return cv2.Rodrigues(np.median(np.array(vecs), axis=0))[0] if vecs else np.eye(3)
 
 
-def _predicted(smoother: Smoother, stamp_ns: int, offset_enu_m: np.ndarray,
-               bias: np.ndarray) -> CameraPose:
-    """An image's pose from its priors and the block around it: its GNSS position moved by
-    the block's local offset from the GNSS (``offset_enu_m``), its attitude prior turned by
-    the block's local attitude bias (:func:`_attitude_bias`; a detached image's own attitude
-    leans into the module)."""
-    prior = smoother.prior(stamp_ns).pose
-    return CameraPose(prior.position_enu_m + offset_enu_m, bias @ prior.enu_from_optical)
-
-
 def unaligned_predictions(smoother: Smoother, config: DensifyConfig) -> dict[int, CameraPose]:
     """The images the first pass left unaligned (no pair matched, or every tie rejected),
-    each with a pose predicted from its priors and the aligned images nearest in flight order
-    (:func:`_predicted`; the block's offset from the GNSS: the median over
-    ``detach_window_images`` each way), so the second pass can try their pairs from the block
-    (``DensifyConfig.match_unaligned``)."""
-    cams = sorted(smoother.camera_estimates(), key=lambda c: c.stamp_ns)
-    aligned = [c for c in cams if c.aligned]
-    if not aligned or len(aligned) == len(cams):
+    each with a pose from its priors and the aligned images nearest in flight order (its GNSS
+    position moved by the block's median offset from the GNSS over ``detach_window_images``
+    each way, its attitude prior turned by their median attitude bias), so the second pass
+    can try their pairs from the block (``DensifyConfig.match_unaligned``)."""
+    aligned, offset = _block_offsets(smoother)
+    lost = sorted(c.stamp_ns for c in smoother.camera_estimates() if not c.aligned)
+    if not aligned or not lost:
         return {}
     stamps = np.array([c.stamp_ns for c in aligned], dtype=np.int64)
-    offset = np.array([c.pose.position_enu_m - smoother.prior(c.stamp_ns).pose.position_enu_m
-                       for c in aligned])
     w = config.detach_window_images
     out = {}
-    for cam in cams:
-        if cam.aligned:
-            continue
-        k = int(np.searchsorted(stamps, cam.stamp_ns))
+    for stamp in lost:
+        k = int(np.searchsorted(stamps, stamp))
         near = min((j for j in (k - 1, k) if 0 <= j < len(aligned)),
-                   key=lambda j: abs(int(stamps[j]) - cam.stamp_ns))
-        around = offset[max(0, near - w):near + w + 1]
-        out[cam.stamp_ns] = _predicted(smoother, cam.stamp_ns, np.median(around, axis=0),
-                                       _attitude_bias(smoother, aligned[max(0, near - w):
-                                                                        near + w + 1]))
+                   key=lambda j: abs(int(stamps[j]) - stamp))
+        window = slice(max(0, near - w), near + w + 1)
+        prior = smoother.prior(stamp).pose
+        out[stamp] = CameraPose(prior.position_enu_m + np.median(offset[window], axis=0),
+                                _attitude_bias(smoother, aligned[window])
+                                @ prior.enu_from_optical)
     return out
 
 

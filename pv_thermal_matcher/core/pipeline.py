@@ -199,8 +199,7 @@ class Pipeline:
             release_freed_memory()  # the LM's freed GBs, before the exports allocate
             if revisit is not None and cfg.densify.enabled:
                 self.densify_stats = self._densify(revisit())
-                ds = self.densify_stats
-                if ds.linked_pairs or ds.detached_images or ds.unaligned_predicted:
+                if self.densify_stats.changed_block:
                     up = self.smoother.refine()
                     release_freed_memory()
             # The global solution judges every observation again: its counts replace the

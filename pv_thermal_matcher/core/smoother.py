@@ -610,8 +610,6 @@ class Smoother:
         """
         ca, cb = self._index[stamp_a], self._index[stamp_b]
         counts = LinkCounts()
-        if self._next_track is None:  # above every id ever given, merged ones included
-            self._next_track = max(self._tracks, default=-1) + 1
         rays_a, rays_b = self._rays(ca, uv_a), self._rays(cb, uv_b)
 
         def plan(i: int) -> tuple[str, int | None, int | None]:
@@ -665,8 +663,7 @@ class Smoother:
                 self._add_raw(tid, ci, uv, kinds[i])
                 counts.extended += 1
             else:
-                tid = self._next_track
-                self._next_track += 1
+                tid = self._new_track_id()
                 self._add_raw(tid, ca, uv_a[i], kinds[i])
                 self._add_raw(tid, cb, uv_b[i], kinds[i])
                 counts.new += 1
@@ -752,6 +749,15 @@ class Smoother:
             tid = self._merged_into[tid]
         return tid
 
+    def _new_track_id(self) -> int:
+        """A track id above every id ever given, merged ones included (a merged id stays
+        taken: the pixel lookups follow it to its survivor)."""
+        if self._next_track is None:
+            self._next_track = max(max(self._tracks, default=-1),
+                                   max(self._merged_into, default=-1)) + 1
+        self._next_track += 1
+        return self._next_track - 1
+
     def _add_raw(self, tid: int, ci: int, uv: np.ndarray, kind: TieKind) -> None:
         """One observation (pixel as observed) of track tid in camera ci."""
         ob = TrackObservation(tid, kind, self._cams[ci].stamp_ns, float(uv[0]), float(uv[1]))
@@ -787,25 +793,20 @@ class Smoother:
         counts = DetachCounts(images=len(cut))
         if not cut:
             return counts
-        if self._next_track is None:
-            self._next_track = max(self._tracks, default=-1) + 1
         for ci, pose in cut.items():
             self._cams[ci].pose = pose
         touched: list[int] = []
         for tid in sorted({tid for ci in cut for tid in self._cams[ci].tracks}):
             t = self._tracks[tid]
+            touched.append(tid)
             inside = [k for k, c in enumerate(t.cams) if c in cut]
             if len(inside) == len(t.cams):
                 t.point = None
-                touched.append(tid)
                 continue
-            outside = [k for k, c in enumerate(t.cams) if c not in cut]
-            self._tracks[tid] = t.subset(outside)
-            touched.append(tid)
+            self._tracks[tid] = t.subset([k for k, c in enumerate(t.cams) if c not in cut])
             counts.split += 1
             if len(inside) >= 2:
-                new = self._next_track
-                self._next_track += 1
+                new = self._new_track_id()
                 self._tracks[new] = t.subset(inside)
                 touched.append(new)
                 for k in inside:
