@@ -16,6 +16,7 @@ import pytest
 
 from pv_thermal_matcher.core.config import DensifyConfig, SmootherConfig, replace
 from pv_thermal_matcher.core.densify import detached_runs, unaligned_predictions
+from pv_thermal_matcher.core.errors import ConfigError
 from pv_thermal_matcher.core.geometry import rotation_angle_deg
 from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
 from pv_thermal_matcher.core.smoother import Smoother
@@ -206,3 +207,12 @@ def test_an_unaligned_image_is_predicted_from_its_priors_and_the_block_around_it
            for name, pose in (('prior', im.prior.pose), ('predicted', predicted[lost]))}
     assert pred_err < prior_err and pred_err < 0.3, (prior_err, pred_err)
     assert rot['predicted'] < rot['prior'], rot
+
+
+@pytest.mark.parametrize(('field', 'value'), [('detach_window_images', 0),
+                                              ('detach_deviation_min_m', 0.0),
+                                              ('detach_step_min_m', -1.0),
+                                              ('detach_runs', 'yes'), ('match_unaligned', 1)])
+def test_detach_settings_out_of_range_name_the_field(field, value):
+    with pytest.raises(ConfigError, match=field):
+        DensifyConfig(**{field: value})
