@@ -2,10 +2,13 @@
 
 For each survey (``default``: the simulator's default dense station; ``utility``: utility-scale
 row spacing with the rows rotated against the flight lines) and each mode (``ours``: points +
-lines + criteria; ``sift``: ``FrontendConfig(mode='sift_baseline')``, the paper's SIFT row) the
-frontend runs frame by frame on the simulator's images with the simulator's PRIOR poses (noisy
-GNSS/attitude; the true poses are used only by the evaluator) and the ground height the pipeline
-starts from (first prior altitude minus the flight height, in the priors' datum). Each run writes
+lines + criteria; ``sift``: ``FrontendConfig(mode='sift_baseline')``, the paper's SIFT row;
+``pipeline``: the whole Pipeline that process_bag runs, the ``ours`` front end plus the
+smoother's rejections, the global refinement and the guided second pass, scored on its final
+tie points: the product's ties) the frontend runs frame by frame on the simulator's images
+with the simulator's PRIOR poses (noisy GNSS/attitude; the true poses are used only by the
+evaluator) and the ground height the pipeline starts from (first prior altitude minus the
+flight height, in the priors' datum). Each run writes
 ``tie_points.csv`` and ``cameras.csv`` (prior poses) into ``OUT/<survey>/<mode>/``, the truth into
 ``OUT/<survey>/truth/``, and is scored by ``sim.evaluate.evaluate_run``.
 
@@ -37,7 +40,7 @@ import numpy as np
 
 from pv_thermal_matcher.core.config import FrontendConfig, unflatten
 from pv_thermal_matcher.core.frontend import Frontend
-from pv_thermal_matcher.core.pipeline import PipelineConfig
+from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
 from pv_thermal_matcher.io.exports import (
     TieRow,
     camera_rows,
@@ -50,7 +53,8 @@ from pv_thermal_matcher.sim.scene import scene_preset
 from pv_thermal_matcher.sim.survey import SurveyConfig, simulate
 from pv_thermal_matcher.sim.truth import save_truth
 
-MODES = {'ours': FrontendConfig(), 'sift': FrontendConfig(mode='sift_baseline')}
+MODES = {'ours': FrontendConfig(), 'sift': FrontendConfig(mode='sift_baseline'),
+         'pipeline': FrontendConfig()}
 
 
 def survey_config(name: str, seed: int, flight: FlightConfig) -> SurveyConfig:
@@ -100,6 +104,25 @@ def run_frontend(survey, config: FrontendConfig, limit: int | None = None,
             rss.append((i, rss_mb()))
     return {'observations': observations, 'feature_ms': feature_ms, 'match_ms': match_ms,
             'rss': rss, 'errors': errors, 'images': n, 'n_observations': n_obs}
+
+
+def run_pipeline(survey, config: FrontendConfig) -> dict:
+    """The whole Pipeline with the front end ``config`` (what process_bag runs: the smoother's
+    post-adjustment rejection, the global refinement and the guided second pass, the frames
+    given again), scored on its final tie points. Stage times are not collected here (the
+    ``ours`` row has the same front end's)."""
+    pipeline = Pipeline(PipelineConfig(frontend=config))
+    n = len(survey)
+    rss = [(0, rss_mb())]
+    for frame in survey.frames(range(n)):
+        pipeline.process(frame.as_frame())
+    result = pipeline.finish(revisit=lambda: (f.as_frame() for f in survey.frames(range(n))))
+    rss.append((n - 1, rss_mb()))
+    observations = [TieRow(tp.track_id, o.stamp_ns, o.u_px, o.v_px)
+                    for tp in result.tie_points for o in tp.observations]
+    return {'observations': observations, 'feature_ms': [], 'match_ms': [], 'rss': rss,
+            'errors': pipeline.errors, 'images': n, 'n_observations': len(observations),
+            'aligned': sum(c.aligned for c in result.cameras)}
 
 
 def connectivity(observations, strips: dict[int, int]) -> tuple[int, int, int]:
@@ -161,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
         _single_threaded()
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     parser.add_argument('--surveys', nargs='*', default=['default', 'utility'])
-    parser.add_argument('--modes', nargs='+', default=['ours', 'sift'], choices=sorted(MODES))
+    parser.add_argument('--modes', nargs='+', default=['ours', 'pipeline', 'sift'],
+                        choices=sorted(MODES))
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--strips', type=int, default=None)
     parser.add_argument('--images-per-strip', type=int, default=None)
@@ -176,7 +200,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     modes = dict(MODES)
     if args.set:
-        modes['ours'] = unflatten(FrontendConfig, _settings(args.set, parser))
+        modes['ours'] = modes['pipeline'] = unflatten(FrontendConfig,
+                                                      _settings(args.set, parser))
     cv2.setNumThreads(1)  # the issue's timings are single core
     flight = FlightConfig()
     if args.strips is not None:
@@ -191,7 +216,8 @@ def main(argv: list[str] | None = None) -> int:
         save_truth(truth_dir, survey.truth, seed=args.seed, priors=priors)
         for mode in args.modes:
             t0 = time.perf_counter()
-            run = run_frontend(survey, modes[mode])
+            runner = run_pipeline if mode == 'pipeline' else run_frontend
+            run = runner(survey, modes[mode])
             wall = time.perf_counter() - t0
             run_dir = args.out / name / mode
             write_run(run_dir, survey, run['observations'])
@@ -207,14 +233,14 @@ def main(argv: list[str] | None = None) -> int:
                 'rss': run['rss'], 'errors': run['errors'], 'wall_s': wall})
             print(f'{name}/{mode}: done in {wall:.0f} s', file=sys.stderr)
     print()
-    head = (f'{"survey":<8} {"mode":<5} {"imgs":>4} {"pair prec":>9} {"across":>7} {"pairs":>7} '
+    head = (f'{"survey":<8} {"mode":<8} {"imgs":>4} {"pair prec":>9} {"across":>7} {"pairs":>7} '
             f'{"obs/img":>8} {">=2 nb":>7} {"x-strip":>7} {"feat ms":>8} {"match ms/nb":>11} '
             f'{"RSS MB start->end":>17} {"errors":>6}')
     print(head)
     print('-' * len(head))
     for r in rows:
         n = r['images']
-        print(f'{r["survey"]:<8} {r["mode"]:<5} {n:>4} {100 * r["precision"]:>8.2f}% '
+        print(f'{r["survey"]:<8} {r["mode"]:<8} {n:>4} {100 * r["precision"]:>8.2f}% '
               f'{100 * r["precision_across"]:>6.2f}% {r["pairs"]:>7} {r["obs_per_image"]:>8.0f} '
               f'{r["tied_2"]:>3}/{n:<3} {r["tied_cross"]:>3}/{n:<3} {r["feature_ms"]:>8.1f} '
               f'{r["match_ms"]:>11.1f} {r["rss"][0][1]:>8.0f}->{r["rss"][-1][1]:<8.0f} '
