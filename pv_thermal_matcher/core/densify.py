@@ -68,6 +68,7 @@ class DensifyStats:
     candidate_pairs: int = 0  # planned: overlapping aligned pairs not matched before
     matched_pairs: int = 0  # matched with at least min_ties ties
     rejected_consensus: int = 0  # the block's difference disagrees with the pairs around it
+    rejected_turn: int = 0  # pairs of a predicted turn image its other pairs do not confirm
     rejected_shift: int = 0  # the block puts the two sides more than shift_max_m apart
     rejected_conflicts: int = 0  # pairs contradicting the tracks, not linked
     linked_pairs: int = 0
@@ -347,6 +348,11 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
             smoother.release_pixel_index(a)
     stored.clear()
     stats.matched_pairs = len(matched)
+    lost_turns = {s for s in lost if turns.get(s, False)}
+    unconfirmed = _unconfirmed_turns(matched, lost_turns, config) if lost_turns else set()
+    kept = [m for m in matched if m.stamp_a not in unconfirmed and m.stamp_b not in unconfirmed]
+    stats.rejected_turn = len(matched) - len(kept)
+    matched = kept
     order = {s: i for i, s in enumerate(sorted(poses))}
     last_pair = {}  # stamp -> index of the last matched pair it is in
     for i, m in enumerate(matched):
@@ -390,6 +396,35 @@ def _match(smoother: Smoother, frontend: Frontend, old, new, poses: Mapping[int,
     diff, count = smoother.pair_difference_m(old.stamp_ns, new.stamp_ns, ties.uv_a, ties.uv_b)
     return _Matched(old.stamp_ns, new.stamp_ns, ties.uv_a, ties.uv_b, list(ties.kinds),
                     diff if count >= 3 else None, ground)
+
+
+def _unconfirmed_turns(matched: list[_Matched], lost_turns: set[int],
+                       config: DensifyConfig) -> set[int]:
+    """The predicted (unaligned) strip-end turn images whose pairs with aligned images do not
+    confirm each other: fewer than two such pairs, or their block differences (oriented from
+    the aligned partner to the turn image) off their median by more than
+    ``consensus_tolerance_m``. A turn image's prediction is the flight's worst (its attitude
+    prior), and one pair alone matched the lattice one module off: on a 64-image utility
+    survey (rows at 160 deg, mono8) a single pair with the strip's last image tied two turn
+    images wrongly into 13 image pairs (pair precision 99.9 -> 98.5 %). Two pairs, one into
+    each strip the turn joins, must put the image in the same place."""
+    seen: dict[int, list[np.ndarray]] = {s: [] for s in lost_turns}
+    for m in matched:
+        if m.difference_m is None:
+            continue
+        if m.stamp_b in lost_turns and m.stamp_a not in lost_turns:
+            seen[m.stamp_b].append(np.asarray(m.difference_m))
+        elif m.stamp_a in lost_turns and m.stamp_b not in lost_turns:
+            seen[m.stamp_a].append(-np.asarray(m.difference_m))
+    out = set()
+    for stamp, diffs in seen.items():
+        if len(diffs) < 2:
+            out.add(stamp)
+            continue
+        d = np.array(diffs)
+        if np.linalg.norm(d - np.median(d, axis=0), axis=1).max() > config.consensus_tolerance_m:
+            out.add(stamp)
+    return out
 
 
 def _agree_with_neighbours(matched: list[_Matched], order: Mapping[int, int],

@@ -15,7 +15,12 @@ import numpy as np
 import pytest
 
 from pv_thermal_matcher.core.config import DensifyConfig, SmootherConfig, replace
-from pv_thermal_matcher.core.densify import detached_runs, unaligned_predictions
+from pv_thermal_matcher.core.densify import (
+    _Matched,
+    _unconfirmed_turns,
+    detached_runs,
+    unaligned_predictions,
+)
 from pv_thermal_matcher.core.errors import ConfigError
 from pv_thermal_matcher.core.geometry import rotation_angle_deg
 from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
@@ -207,6 +212,28 @@ def test_an_unaligned_image_is_predicted_from_its_priors_and_the_block_around_it
            for name, pose in (('prior', im.prior.pose), ('predicted', predicted[lost]))}
     assert pred_err < prior_err and pred_err < 0.3, (prior_err, pred_err)
     assert rot['predicted'] < rot['prior'], rot
+
+
+def _pair(a: int, b: int, diff) -> _Matched:
+    empty = np.zeros((0, 2))
+    return _Matched(a, b, empty, empty, [], None if diff is None else np.array(diff), 0.0)
+
+
+def test_a_predicted_turn_image_needs_two_pairs_that_put_it_in_one_place():
+    # Turn image 5 (unaligned, predicted) between strip images 4 and 6; turn image 9 with one
+    # pair only; turn image 12 pulled two ways (the strips around it disagree by a module).
+    config = DensifyConfig()
+    matched = [
+        _pair(4, 5, [0.05, -0.17, 0.0]), _pair(5, 6, [-0.06, 0.19, 0.0]),  # agree (oriented)
+        _pair(8, 9, [0.33, 0.17, 0.0]),
+        _pair(11, 12, [0.4, 0.0, 0.0]), _pair(12, 13, [0.5, 0.0, 0.0]),  # 0.4 vs -0.5
+        _pair(20, 21, [0.9, 0.0, 0.0]),  # not a turn image: not judged here
+    ]
+    assert _unconfirmed_turns(matched, {5, 9, 12}, config) == {9, 12}
+    # A pair between two predicted turn images confirms neither; an unknown difference
+    # (too few ties on tracks) is no evidence.
+    assert _unconfirmed_turns([_pair(4, 5, [0.0, 0.0, 0.0]), _pair(5, 7, [0.0, 0.0, 0.0]),
+                               _pair(5, 6, None)], {5, 7}, config) == {5, 7}
 
 
 @pytest.mark.parametrize(('field', 'value'), [('detach_window_images', 0),
