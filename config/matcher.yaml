@@ -285,6 +285,14 @@ matcher_node:
     ground_height_max_step_m: 0.1
     # predict_from_refined_poses (bool; see PipelineConfig)
     predict_from_refined_poses: false
+    # flight_height_candidates_m (list of float; see PipelineConfig)
+    flight_height_candidates_m: [20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0, 55.0, 60.0, 70.0, 80.0, 90.0, 100.0, 115.0, 130.0, 150.0]
+    # flight_height_probe_images (int; see PipelineConfig)
+    flight_height_probe_images: 10
+    # flight_height_probe_min_ties (int; see PipelineConfig)
+    flight_height_probe_min_ties: 30
+    # flight_height_tolerance (float; see PipelineConfig)
+    flight_height_tolerance: 0.25
     # both bracketing fixes within this of the image (5-10 Hz GNSS)
     sync.gnss_tolerance_s: 0.5
     # both bracketing attitudes within this (10-50 Hz)

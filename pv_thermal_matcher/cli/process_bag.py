@@ -23,6 +23,7 @@ and the exit message say so (exit 0).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -273,6 +274,10 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
         notes.append(f'second pass (guided by the refined block): {ds.linked_pairs} of '
                      f'{ds.candidate_pairs} unmatched overlapping pairs linked, '
                      f'{ds.linked_ties} ties ({ds.merged} track merges), {ds.time_s:.0f} s')
+    probe = run.pipeline.flight_height_probe
+    if probe is not None and probe.applied:
+        notes.append(f'flight height measured from the first pair: {probe.measured_m:.1f} m '
+                     f'(flight_height_m {run.pipeline.config.flight_height_m:g} m not used)')
     note = '; '.join(notes)
     exports = _write_exports(out, run, survey, refinement_s=refinement_s,
                              truncated=reader.truncated, note=note)
@@ -281,7 +286,9 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
             'truncation': reader.error, 'drops': dict(run.assembler.drops),
             'frame_errors': run.pipeline.errors, 'incremental_s': round(incremental_s, 2),
             'refinement_s': round(refinement_s, 2),
-            'densify': None if ds is None else ds.as_dict(), **exports}
+            'densify': None if ds is None else ds.as_dict(),
+            'flight_height_probe': None if probe is None else dataclasses.asdict(probe),
+            **exports}
 
 
 def main(args: list[str] | None = None) -> int:

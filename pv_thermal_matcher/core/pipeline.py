@@ -15,7 +15,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import DensifyConfig, FrontendConfig, SmootherConfig, check_range, replace
+from .config import (
+    DensifyConfig,
+    FrontendConfig,
+    SmootherConfig,
+    check_numbers,
+    check_range,
+    replace,
+)
+from .criteria import triangulate
 from .densify import DensifyStats, densify
 from .errors import ConfigError, InputError, PvThermalError
 from .frontend import Frontend
@@ -47,6 +55,21 @@ class PipelineConfig:
     # incremental solution drifted along the strips, predictions from it locked onto whole-module
     # shifts (82 % pair precision, 2 m camera error) where the priors gave 99.96 % and 0.12 m.
     predict_from_refined_poses: bool = False
+    # An unknown flight height: every predicted displacement scales with the height above
+    # the ground, so a wrong ``flight_height_m`` mispredicts each shift by a share of the
+    # baseline (a 60 m flight read as 40 m: ~50 px, two modules; no tie in the first 21
+    # images of a 64-image survey). While the smoother has placed no ground yet, an image that
+    # got no ties is matched again against the image before it at each of these heights above
+    # the ground (priors as the prediction); the pair's ties at the height giving the most (at
+    # least ``flight_height_probe_min_ties``), intersected through the priors, place the
+    # ground (``ground_height_percentile``). At most ``flight_height_probe_images`` images are
+    # probed; () turns it off.
+    flight_height_candidates_m: tuple[float, ...] = (
+        20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0, 55.0, 60.0, 70.0, 80.0, 90.0, 100.0, 115.0,
+        130.0, 150.0)
+    flight_height_probe_images: int = 10
+    flight_height_probe_min_ties: int = 30
+    flight_height_tolerance: float = 0.25
 
     def __post_init__(self) -> None:
         if not isinstance(self.frontend, FrontendConfig) or \
@@ -60,6 +83,19 @@ class PipelineConfig:
         check_range(self, 'ground_height_percentile', 0.0, 100.0)
         check_range(self, 'ground_height_free_images', 0, 1000000)
         check_range(self, 'ground_height_max_step_m', 0.0, 1000.0)
+        check_numbers(self, 'flight_height_candidates_m', 1.0, 10000.0, nonempty=False)
+        check_range(self, 'flight_height_probe_images', 0, 1000000)
+        check_range(self, 'flight_height_probe_min_ties', 1, 1000000)
+        check_range(self, 'flight_height_tolerance', 0.0, 10.0)
+
+
+@dataclass(frozen=True)
+class FlightHeightProbe:
+    """The flight height measured from the first pair (PipelineConfig.flight_height_*)."""
+
+    measured_m: float  # prior altitude minus the ties' ground (m)
+    ties: int  # ties of the best candidate height
+    applied: bool  # it replaced the configured flight height (beyond the tolerance)
 
 
 def _check_frame(frame: Frame) -> None:
@@ -90,6 +126,10 @@ class Pipeline:
         self._stats: dict[int, FrameStats] = {}
         self._ground_height_m: float | None = None
         self._ground_updates = 0
+        self._ground_seen = False  # the smoother has placed the ground (tie points) once
+        self._probes_left = config.flight_height_probe_images if \
+            config.flight_height_candidates_m else 0
+        self.flight_height_probe: FlightHeightProbe | None = None  # None: nothing measured
         self.errors = 0  # frames that failed and were counted
         self.densify_stats: DensifyStats | None = None  # the second pass, when finish() ran it
 
@@ -141,6 +181,8 @@ class Pipeline:
             out = self.frontend.process(frame, ground_height_m=self._ground_height_m,
                                         refined_poses=refined)
             stats = out.stats
+            if self._probes_left and not self._ground_seen:
+                self._probe_flight_height(frame)
             up = self.smoother.add_image(stamp, frame.prior, frame.intrinsics, out.observations)
             stats.time_smoother_ms = up.time_ms
             stats.rejected_post_adjustment += up.rejected_post_adjustment
@@ -155,12 +197,54 @@ class Pipeline:
         self._stats.setdefault(stamp, stats)
         return FrameResult(stamp, stats, tie_points, cameras)
 
+    def _probe_flight_height(self, frame: Frame) -> None:
+        """Match the new image against the window image before it at each candidate flight
+        height (PipelineConfig.flight_height_candidates_m, the priors as the prediction). The
+        candidate with the most ties, when they reach ``flight_height_probe_min_ties``, gives
+        the ground: its ties intersected through the priors, at the ground percentile (the
+        tie count is flat over the heights the coarse search can correct, so it only says
+        where the pair matches; the intersection says how high the ground is)."""
+        self._probes_left -= 1
+        stamp = int(frame.stamp_ns)
+        new = self.frontend.stored(stamp)
+        earlier = [s for s in self.frontend.window_stamps if s < stamp]
+        if new is None or not earlier:
+            return
+        old = self.frontend.stored(earlier[-1])
+        altitude_m = float(frame.prior.pose.position_enu_m[2])
+        best = None
+        for height_m in self.config.flight_height_candidates_m:
+            ground = altitude_m - height_m
+            ties, _ = self.frontend.match_stored(old, new, old.prior.pose, new.prior.pose,
+                                                 ground_height_m=ground, surface_m=ground)
+            if best is None or len(ties.keys_b) > len(best.keys_b):
+                best = ties
+        need = self.config.flight_height_probe_min_ties
+        if best is None or len(best.keys_b) < need:
+            return
+        x = triangulate(old.prior.pose, new.prior.pose, old.intrinsics, new.intrinsics,
+                        best.uv_a, best.uv_b)
+        heights = x[np.isfinite(x).all(axis=1), 2]
+        heights = heights[heights < altitude_m]
+        if len(heights) < need:
+            return
+        ground_m = float(np.percentile(heights, self.config.ground_height_percentile))
+        self._probes_left = 0
+        configured = self.config.flight_height_m
+        applied = abs(altitude_m - ground_m - configured) > \
+            self.config.flight_height_tolerance * configured
+        if applied:
+            self._ground_height_m = ground_m
+        self.flight_height_probe = FlightHeightProbe(altitude_m - ground_m, len(best.keys_b),
+                                                     applied)
+
     def _update_ground_height(self) -> None:
         cfg = self.config
         h = self.smoother.ground_height_m(prior_frame=not cfg.predict_from_refined_poses,
                                           percentile=cfg.ground_height_percentile)
         if h is None or self._ground_height_m is None:
             return
+        self._ground_seen = True
         step = cfg.ground_height_update_weight * (h - self._ground_height_m)
         # Nothing stands below the ground: the first images may lower it freely, but raise it
         # only at the bounded rate, and not at all while the image in view is matched on a
