@@ -288,9 +288,11 @@ matcher_node:
     # flight_height_candidates_m (list of float; see PipelineConfig)
     flight_height_candidates_m: [20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0, 55.0, 60.0, 70.0, 80.0, 90.0, 100.0, 115.0, 130.0, 150.0]
     # flight_height_probe_images (int; see PipelineConfig)
-    flight_height_probe_images: 10
+    flight_height_probe_images: 8
     # flight_height_probe_min_ties (int; see PipelineConfig)
     flight_height_probe_min_ties: 30
+    # agreeing measured pairs for a decision
+    flight_height_probe_pairs_min: 3
     # flight_height_tolerance (float; see PipelineConfig)
     flight_height_tolerance: 0.25
     # both bracketing fixes within this of the image (5-10 Hz GNSS)

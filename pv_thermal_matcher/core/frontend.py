@@ -169,10 +169,6 @@ class Frontend:
     def window_stamps(self) -> tuple[int, ...]:
         return tuple(self._window)
 
-    def stored(self, stamp_ns: int) -> _Stored | None:
-        """A window image's stored features (for :meth:`match_stored`); None when not held."""
-        return self._window.get(stamp_ns)
-
     def forget(self, stamp_ns: int) -> None:
         """Drop an image from the window (its tracks keep their ids; it gets no new matches)."""
         self._window.pop(stamp_ns, None)

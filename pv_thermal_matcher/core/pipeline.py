@@ -27,6 +27,7 @@ from .criteria import triangulate
 from .densify import DensifyStats, densify
 from .errors import ConfigError, InputError, PvThermalError
 from .frontend import Frontend
+from .neighbours import yaw_difference_deg
 from .smoother import Smoother, release_freed_memory
 from .types import Frame, FrameResult, FrameStats, SurveyResult
 
@@ -58,17 +59,24 @@ class PipelineConfig:
     # An unknown flight height: every predicted displacement scales with the height above
     # the ground, so a wrong ``flight_height_m`` mispredicts each shift by a share of the
     # baseline (a 60 m flight read as 40 m: ~50 px, two modules; no tie in the first 21
-    # images of a 64-image survey). While the smoother has placed no ground yet, an image that
-    # got no ties is matched again against the image before it at each of these heights above
-    # the ground (priors as the prediction); the pair's ties at the height giving the most (at
-    # least ``flight_height_probe_min_ties``), intersected through the priors, place the
-    # ground (``ground_height_percentile``). At most ``flight_height_probe_images`` images are
-    # probed; () turns it off.
+    # images of a 64-image survey). Each of the first ``flight_height_probe_images`` images is
+    # matched again against the image before it at each of these heights
+    # above the ground (priors as the prediction); the ties of the height nearest the
+    # configured one among those giving at least half the most ties (and
+    # ``flight_height_probe_min_ties``), intersected through the priors, measure the ground
+    # (``ground_height_percentile``). One pair's measurement is only as good as the
+    # priors' relative attitude (half a degree is 10 % of a 100 px parallax: 68.6 m on an
+    # 80 m flight) or off by a module when the pair matched a repetition, so the median of the
+    # largest group of measurements within 10 % of each other is taken (at least
+    # ``flight_height_probe_pairs_min``; turn images and pairs across a turn are not probed).
+    # It replaces the configured ground when the two flight heights differ by more than
+    # ``flight_height_tolerance``. () turns it off.
     flight_height_candidates_m: tuple[float, ...] = (
         20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0, 55.0, 60.0, 70.0, 80.0, 90.0, 100.0, 115.0,
         130.0, 150.0)
-    flight_height_probe_images: int = 10
+    flight_height_probe_images: int = 8
     flight_height_probe_min_ties: int = 30
+    flight_height_probe_pairs_min: int = 3  # agreeing measured pairs for a decision
     flight_height_tolerance: float = 0.25
 
     def __post_init__(self) -> None:
@@ -86,6 +94,7 @@ class PipelineConfig:
         check_numbers(self, 'flight_height_candidates_m', 1.0, 10000.0, nonempty=False)
         check_range(self, 'flight_height_probe_images', 0, 1000000)
         check_range(self, 'flight_height_probe_min_ties', 1, 1000000)
+        check_range(self, 'flight_height_probe_pairs_min', 1, 1000000)
         check_range(self, 'flight_height_tolerance', 0.0, 10.0)
 
 
@@ -93,8 +102,8 @@ class PipelineConfig:
 class FlightHeightProbe:
     """The flight height measured from the first pair (PipelineConfig.flight_height_*)."""
 
-    measured_m: float  # prior altitude minus the ties' ground (m)
-    ties: int  # ties of the best candidate height
+    measured_m: float  # prior altitude minus the median measured ground (m)
+    pairs: int  # pairs in the agreeing group the measurement is the median of
     applied: bool  # it replaced the configured flight height (beyond the tolerance)
 
 
@@ -126,7 +135,9 @@ class Pipeline:
         self._stats: dict[int, FrameStats] = {}
         self._ground_height_m: float | None = None
         self._ground_updates = 0
-        self._ground_seen = False  # the smoother has placed the ground (tie points) once
+        self._probe_grounds: list[float] = []  # grounds measured by probed pairs (ENU up, m)
+        self._probe_frames: list[Frame] = []  # the frames so far while probing (a restart)
+        self._probe_last = None  # the previous probed frame's features
         self._probes_left = config.flight_height_probe_images if \
             config.flight_height_candidates_m else 0
         self.flight_height_probe: FlightHeightProbe | None = None  # None: nothing measured
@@ -173,6 +184,8 @@ class Pipeline:
             if self._ground_height_m is None:
                 self._ground_height_m = float(frame.prior.pose.position_enu_m[2]
                                               - self.config.flight_height_m)
+            if self._probes_left:
+                self._probe_flight_height(frame)
             refined = {}
             if self.config.predict_from_refined_poses:
                 refined = {e.stamp_ns: e.pose for e in
@@ -181,8 +194,6 @@ class Pipeline:
             out = self.frontend.process(frame, ground_height_m=self._ground_height_m,
                                         refined_poses=refined)
             stats = out.stats
-            if self._probes_left and not self._ground_seen:
-                self._probe_flight_height(frame)
             up = self.smoother.add_image(stamp, frame.prior, frame.intrinsics, out.observations)
             stats.time_smoother_ms = up.time_ms
             stats.rejected_post_adjustment += up.rejected_post_adjustment
@@ -198,45 +209,89 @@ class Pipeline:
         return FrameResult(stamp, stats, tie_points, cameras)
 
     def _probe_flight_height(self, frame: Frame) -> None:
-        """Match the new image against the window image before it at each candidate flight
-        height (PipelineConfig.flight_height_candidates_m, the priors as the prediction). The
-        candidate with the most ties, when they reach ``flight_height_probe_min_ties``, gives
-        the ground: its ties intersected through the priors, at the ground percentile (the
-        tie count is flat over the heights the coarse search can correct, so it only says
-        where the pair matches; the intersection says how high the ground is)."""
+        """Before the new image is matched: measure the ground from its pair with the image
+        before it (PipelineConfig.flight_height_*). As soon as
+        ``flight_height_probe_pairs_min`` measurements agree, their group's median replaces
+        the ground when the flight heights differ beyond the tolerance, and the images
+        matched so far at the wrong height are matched again from a fresh front end and
+        smoother (their wrong ties would stay in the block: an 80 m utility survey kept 10 %
+        wrong pairs and metres of camera error from four such images); the probing ends."""
         self._probes_left -= 1
-        stamp = int(frame.stamp_ns)
-        new = self.frontend.stored(stamp)
-        earlier = [s for s in self.frontend.window_stamps if s < stamp]
-        if new is None or not earlier:
-            return
-        old = self.frontend.stored(earlier[-1])
+        try:
+            new = self.frontend.describe(frame)
+        except Exception:  # a bad image: no measurement (its matching counts the error)
+            new = None
+        last, self._probe_last = self._probe_last, new
+        if last is not None and new is not None and yaw_difference_deg(
+                last.prior.pose.yaw_deg(), new.prior.pose.yaw_deg()) <= \
+                self.config.frontend.criteria.turn_yaw_rate_deg:
+            ground = self._measure_ground(last, new)  # a turn's attitude prior is the worst
+            if ground is not None:
+                self._probe_grounds.append(ground)
+        earlier, self._probe_frames = self._probe_frames, [*self._probe_frames, frame]
         altitude_m = float(frame.prior.pose.position_enu_m[2])
-        best = None
+        heights = altitude_m - np.array(self._probe_grounds)
+        # The largest group of measurements within 10 % of each other: one pair's is off by its
+        # priors' relative attitude (+-8 %), a pair matched on a repetition by a module or a row.
+        near = [np.abs(heights - h) <= 0.1 * h for h in heights]
+        if not near or max(map(np.sum, near)) < self.config.flight_height_probe_pairs_min:
+            if not self._probes_left:
+                self._probe_frames, self._probe_last = [], None
+            return  # undecided: probe the next image (as many as flight_height_probe_images)
+        self._probes_left = 0
+        self._probe_frames, self._probe_last = [], None
+        group = max(near, key=lambda m: (int(m.sum()), -float(np.std(heights[m]))))
+        ground_m = altitude_m - float(np.median(heights[group]))
+        configured = self.config.flight_height_m
+        applied = abs(ground_m - (altitude_m - configured)) > \
+            self.config.flight_height_tolerance * configured
+        self.flight_height_probe = FlightHeightProbe(altitude_m - ground_m, int(group.sum()),
+                                                     applied)
+        if applied:
+            self._ground_height_m = ground_m
+            self._match_again(earlier)
+
+    def _match_again(self, frames: list[Frame]) -> None:
+        """Forget the block and match these frames again (after the flight-height probe)."""
+        self.frontend = Frontend(self.config.frontend)
+        self.smoother = self._new_smoother()
+        self._ground_updates = 0
+        for f in frames:
+            old = self._stats.pop(int(f.stamp_ns), None)
+            self.errors -= bool(old is not None and old.error)
+        for f in frames:
+            self.process(f)
+
+    def _measure_ground(self, old, new) -> float | None:
+        """One pair's ground (ENU up, m, the priors' datum): matched at every candidate height,
+        the ties of the best (most ties) intersected through the priors, at the ground
+        percentile; None when no height gives ``flight_height_probe_min_ties``. (The tie count
+        is flat over the heights the coarse search can correct: it says where the pair
+        matches, the intersection how high the ground is.)"""
+        altitude_m = float(new.prior.pose.position_enu_m[2])
+        tried = []
         for height_m in self.config.flight_height_candidates_m:
             ground = altitude_m - height_m
             ties, _ = self.frontend.match_stored(old, new, old.prior.pose, new.prior.pose,
                                                  ground_height_m=ground, surface_m=ground)
-            if best is None or len(ties.keys_b) > len(best.keys_b):
-                best = ties
+            tried.append((height_m, ties))
         need = self.config.flight_height_probe_min_ties
-        if best is None or len(best.keys_b) < need:
-            return
+        most = max(len(t.keys_b) for _, t in tried)
+        if most < need:
+            return None
+        # The height nearest the configured one among those matching about as well as the
+        # best: a shorter predicted shift matched on a repetition (a row one baseline short)
+        # overlaps more and gives more ties (a 40 m flight at 70 % overlap: 120 m won).
+        configured = self.config.flight_height_m
+        _, best = min(((h, t) for h, t in tried if len(t.keys_b) >= max(need, most / 2)),
+                      key=lambda ht: abs(math.log(ht[0] / configured)))
         x = triangulate(old.prior.pose, new.prior.pose, old.intrinsics, new.intrinsics,
                         best.uv_a, best.uv_b)
         heights = x[np.isfinite(x).all(axis=1), 2]
         heights = heights[heights < altitude_m]
         if len(heights) < need:
-            return
-        ground_m = float(np.percentile(heights, self.config.ground_height_percentile))
-        self._probes_left = 0
-        configured = self.config.flight_height_m
-        applied = abs(altitude_m - ground_m - configured) > \
-            self.config.flight_height_tolerance * configured
-        if applied:
-            self._ground_height_m = ground_m
-        self.flight_height_probe = FlightHeightProbe(altitude_m - ground_m, len(best.keys_b),
-                                                     applied)
+            return None
+        return float(np.percentile(heights, self.config.ground_height_percentile))
 
     def _update_ground_height(self) -> None:
         cfg = self.config
@@ -244,7 +299,6 @@ class Pipeline:
                                           percentile=cfg.ground_height_percentile)
         if h is None or self._ground_height_m is None:
             return
-        self._ground_seen = True
         step = cfg.ground_height_update_weight * (h - self._ground_height_m)
         # Nothing stands below the ground: the first images may lower it freely, but raise it
         # only at the bounded rate, and not at all while the image in view is matched on a

@@ -161,38 +161,39 @@ def test_a_flight_that_starts_over_a_rooftop_array_keeps_the_ground_at_the_groun
     assert all(n > 0 for n in own[14:20])  # the ground images after the roof are tied
 
 
-def test_an_unknown_flight_height_is_measured_from_the_first_pair():
+def test_an_unknown_flight_height_is_measured_from_the_first_pairs():
     """A 60 m flight read with the default 40 m: every predicted shift is off by half the
     baseline and the lattice matches nothing; the probe measures the height from the first
-    pair (its ties intersected through the priors) and the images after it are tied."""
+    images' pairs (their ties intersected through the priors, the median over the pairs) and
+    the images after it are tied."""
     sv = simulate(SurveyConfig(layout='dense', seed=21, flight=FlightConfig(
-        strips=1, images_per_strip=5, turn_images=0, altitude_m=60.0, heading_deg=45.0)))
-    frames = [sv.frame(i).as_frame() for i in range(4)]
-    true_height = float(np.mean([p.position_enu_m[2] for p in sv.true_poses[:4]])
+        strips=1, images_per_strip=11, turn_images=0, altitude_m=60.0, heading_deg=45.0)))
+    frames = [sv.frame(i).as_frame() for i in range(11)]
+    true_height = float(np.mean([p.position_enu_m[2] for p in sv.true_poses[:11]])
                         - sv.mean_ground_height_m)
     probed, blind = Pipeline(), Pipeline(PipelineConfig(flight_height_candidates_m=()))
     own = {'probed': [], 'blind': []}
     for frame in frames:
         own['probed'].append(probed.process(frame).stats.tie_observations)
         own['blind'].append(blind.process(frame).stats.tie_observations)
-    assert probed.flight_height_probe is not None and blind.flight_height_probe is None
-    measured = probed.flight_height_probe.measured_m
-    assert abs(measured - true_height) < 0.1 * true_height and probed.flight_height_probe.applied
-    assert probed.flight_height_probe.ties >= 30
-    # The ground moved to the measurement (priors' datum), the blind one stayed 20 m off.
-    prior_alt = frames[1].prior.pose.position_enu_m[2]
-    assert abs(probed.ground_height_m - (prior_alt - measured)) < 1.0
-    assert min(own['probed'][2:]) > 100 and sum(own['blind']) == 0
+    probe = probed.flight_height_probe
+    assert probe is not None and blind.flight_height_probe is None
+    assert abs(probe.measured_m - true_height) < 0.1 * true_height and probe.applied
+    assert probe.pairs >= PipelineConfig().flight_height_probe_pairs_min
+    # Decided at the last probed image; the images after it are matched at the measured
+    # height, the blind pipeline's at 40 m match nothing.
+    decided = PipelineConfig().flight_height_probe_images
+    assert min(own['probed'][decided:]) > 100 and sum(own['blind']) == 0
 
 
-def test_a_flight_height_within_the_tolerance_keeps_the_configured_ground(survey):
-    """The default survey flies at 40 m: the probe measures it and leaves the ground alone."""
+def test_a_flight_height_within_the_tolerance_keeps_the_configured_ground():
+    """A 40 m flight (the default): the probe measures it and leaves the ground alone."""
+    sv = simulate(SurveyConfig(layout='dense', seed=5, flight=FlightConfig(
+        strips=1, images_per_strip=10, turn_images=0)))
     pipe = Pipeline()
-    frames = [survey.frame(i).as_frame() for i in range(3)]
-    for frame in frames:
-        pipe.process(frame)
+    for frame in sv.frames():
+        pipe.process(frame.as_frame())
     assert abs(pipe.flight_height_probe.measured_m - 40.0) < 4.0
     assert not pipe.flight_height_probe.applied
-    assert pipe.ground_height_m is not None
     with pytest.raises(ConfigError, match='flight_height_candidates_m'):
         PipelineConfig(flight_height_candidates_m=(0.0, 40.0))
