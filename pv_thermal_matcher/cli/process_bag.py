@@ -276,7 +276,7 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
                      f'{ds.linked_ties} ties ({ds.merged} track merges), {ds.time_s:.0f} s')
     probe = run.pipeline.flight_height_probe
     if probe is not None and probe.applied:
-        notes.append(f'flight height measured from the first pair: {probe.measured_m:.1f} m '
+        notes.append(f'flight height measured from the first pairs: {probe.measured_m:.1f} m '
                      f'(flight_height_m {run.pipeline.config.flight_height_m:g} m not used)')
     note = '; '.join(notes)
     exports = _write_exports(out, run, survey, refinement_s=refinement_s,
