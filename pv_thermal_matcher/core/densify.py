@@ -201,9 +201,11 @@ def _attitude_bias(smoother: Smoother, cams: Sequence) -> np.ndarray:
 def unaligned_predictions(smoother: Smoother, config: DensifyConfig) -> dict[int, CameraPose]:
     """The images the first pass left unaligned (no pair matched, or every tie rejected),
     each with a pose from its priors and the aligned images nearest in flight order (its GNSS
-    position moved by the block's median offset from the GNSS over ``detach_window_images``
-    each way, its attitude prior turned by their median attitude bias), so the second pass
-    can try their pairs from the block (``DensifyConfig.match_unaligned``)."""
+    position moved by the block's offset from the GNSS, the median over
+    ``detach_window_images`` each way or the mean of the aligned images just before and after
+    it, whichever the images around it agree with more; its attitude prior turned by the
+    median attitude bias over the window), so the second pass can try their pairs from the
+    block (``DensifyConfig.match_unaligned``)."""
     aligned, offset = _block_offsets(smoother)
     lost = sorted(c.stamp_ns for c in smoother.camera_estimates() if not c.aligned)
     if not aligned or not lost:
@@ -217,7 +219,19 @@ def unaligned_predictions(smoother: Smoother, config: DensifyConfig) -> dict[int
                    key=lambda j: abs(int(stamps[j]) - stamp))
         window = slice(max(0, near - w), near + w + 1)
         prior = smoother.prior(stamp).pose
-        out[stamp] = CameraPose(prior.position_enu_m + np.median(offset[window], axis=0),
+        # The position: the block's offset from the GNSS, either the median around it or the
+        # mean of the aligned images just before and after it, whichever more of the six
+        # aligned images around it agree with (east/north within gnss_relative_max_m, the
+        # pairs' GNSS agreement). The offset bends locally: at a strip end 0.35 m off the
+        # median, which failed that agreement for all of a turn image's pairs but one; where
+        # the two images around it disagree the mean fails it instead.
+        candidates = [np.median(offset[window], axis=0),
+                      offset[max(0, k - 1):k + 1].mean(axis=0)]
+        around = offset[max(0, k - 3):k + 3, :2]
+        agree = [int(np.sum(np.linalg.norm(around - c[:2], axis=1)
+                            <= config.gnss_relative_max_m)) for c in candidates]
+        shift = candidates[1] if agree[1] > agree[0] else candidates[0]
+        out[stamp] = CameraPose(prior.position_enu_m + shift,
                                 _attitude_bias(smoother, aligned[window])
                                 @ prior.enu_from_optical)
     return out
