@@ -5,7 +5,7 @@ the default parameters, evaluate).
 Per survey it prints: images aligned, pair precision (all, across strips, with a turn image),
 images tied to >= 2 others, camera position RMSE after a best-fit similarity (X/Y/Z, and the raw
 GNSS's in 3D beside it), rotation error median after the similarity (ours, raw), the flight
-height measured from the first pair, and seconds per image. Surveys already simulated in OUT
+height measured from the first pairs, and seconds per image. Surveys already simulated in OUT
 are reused (delete them to render again).
 
     nice -n 10 .venv/bin/python bench/bench_generalisation.py -o /tmp/bench_generalisation
@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> int:
         print(_row(r))
     print('(cameras: RMSE after a best-fit similarity, GNSS: the raw priors\' in 3D; rot: '
           'rotation error median after it, deg; H: flight height measured from the first '
-          'pair, * = used instead of flight_height_m)')
+          'pairs, * = used instead of flight_height_m)')
     return 0
 
 

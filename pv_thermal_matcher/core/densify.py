@@ -363,7 +363,7 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     stored.clear()
     stats.matched_pairs = len(matched)
     lost_turns = {s for s in lost if turns.get(s, False)}
-    unconfirmed = _unconfirmed_turns(matched, lost_turns, config) if lost_turns else set()
+    unconfirmed = _unconfirmed_turns(matched, lost_turns, config)
     kept = [m for m in matched if m.stamp_a not in unconfirmed and m.stamp_b not in unconfirmed]
     stats.rejected_turn = len(matched) - len(kept)
     matched = kept

@@ -100,7 +100,7 @@ class PipelineConfig:
 
 @dataclass(frozen=True)
 class FlightHeightProbe:
-    """The flight height measured from the first pair (PipelineConfig.flight_height_*)."""
+    """The flight height measured from the first pairs (PipelineConfig.flight_height_*)."""
 
     measured_m: float  # prior altitude minus the median measured ground (m)
     pairs: int  # pairs in the agreeing group the measurement is the median of
@@ -234,12 +234,13 @@ class Pipeline:
         # The largest group of measurements within 10 % of each other: one pair's is off by its
         # priors' relative attitude (+-8 %), a pair matched on a repetition by a module or a row.
         near = [np.abs(heights - h) <= 0.1 * h for h in heights]
-        if not near or max(map(np.sum, near)) < self.config.flight_height_probe_pairs_min:
-            if not self._probes_left:
-                self._probe_frames, self._probe_last = [], None
-            return  # undecided: probe the next image (as many as flight_height_probe_images)
-        self._probes_left = 0
-        self._probe_frames, self._probe_last = [], None
+        decided = bool(near) and \
+            max(map(np.sum, near)) >= self.config.flight_height_probe_pairs_min
+        if decided or not self._probes_left:
+            self._probes_left = 0
+            self._probe_frames, self._probe_last = [], None
+        if not decided:
+            return  # probe the next image (as many as flight_height_probe_images)
         group = max(near, key=lambda m: (int(m.sum()), -float(np.std(heights[m]))))
         ground_m = altitude_m - float(np.median(heights[group]))
         configured = self.config.flight_height_m
@@ -264,8 +265,9 @@ class Pipeline:
 
     def _measure_ground(self, old, new) -> float | None:
         """One pair's ground (ENU up, m, the priors' datum): matched at every candidate height,
-        the ties of the best (most ties) intersected through the priors, at the ground
-        percentile; None when no height gives ``flight_height_probe_min_ties``. (The tie count
+        the ties of the height nearest ``flight_height_m`` among those giving at least half the
+        most intersected through the priors, at the ground percentile; None when no height
+        gives ``flight_height_probe_min_ties``. (The tie count
         is flat over the heights the coarse search can correct: it says where the pair
         matches, the intersection how high the ground is.)"""
         altitude_m = float(new.prior.pose.position_enu_m[2])

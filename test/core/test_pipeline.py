@@ -197,3 +197,25 @@ def test_a_flight_height_within_the_tolerance_keeps_the_configured_ground():
     assert not pipe.flight_height_probe.applied
     with pytest.raises(ConfigError, match='flight_height_candidates_m'):
         PipelineConfig(flight_height_candidates_m=(0.0, 40.0))
+
+
+@pytest.mark.parametrize(('field', 'value'), [('flight_height_probe_images', -1),
+                                              ('flight_height_probe_min_ties', 0),
+                                              ('flight_height_probe_pairs_min', 0),
+                                              ('flight_height_tolerance', -0.1),
+                                              ('flight_height_candidates_m',
+                                               (40.0, float('nan')))])
+def test_flight_height_probe_settings_out_of_range_name_the_field(field, value):
+    with pytest.raises(ConfigError, match=field):
+        PipelineConfig(**{field: value})
+
+
+def test_a_blank_image_while_probing_is_no_measurement_and_no_error(frames):
+    """A uniform image among the first ones: the probe measures nothing from its pairs, the
+    frame is processed (no ties) and the run goes on."""
+    pipe = Pipeline()
+    blank = dataclasses.replace(frames[1], image=np.zeros_like(frames[1].image))
+    results = [pipe.process(f) for f in (frames[0], blank, *frames[2:4])]
+    assert pipe.errors == 0 and results[1].stats.tie_observations == 0
+    assert all(r.stamp_ns == f.stamp_ns for r, f in zip(results, (frames[0], blank, *frames[2:4]),
+                                                        strict=True))
