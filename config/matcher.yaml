@@ -176,7 +176,11 @@ matcher_node:
     # fixes farther apart share less of their error
     smoother.gnss_increment_max_gap_s: 10.0
     # smoother.gnss_increments_in_refinement (bool; see PipelineConfig)
-    smoother.gnss_increments_in_refinement: false
+    smoother.gnss_increments_in_refinement: true
+    # east/north
+    smoother.refine_gnss_increment_sigma_m: 0.2
+    # up
+    smoother.refine_gnss_increment_sigma_up_m: 0.3
     # windows
     smoother.attitude_sigma_scale: 1.0
     # global refinement
@@ -241,6 +245,8 @@ matcher_node:
     densify.detach_deviation_min_m: 0.6
     # a break: consecutive deviations differ by this at least
     densify.detach_step_min_m: 0.5
+    # densify.detach_after_pass (bool; see PipelineConfig)
+    densify.detach_after_pass: true
     # densify.match_unaligned (bool; see PipelineConfig)
     densify.match_unaligned: true
     # a pair sharing more tracks than this was matched already

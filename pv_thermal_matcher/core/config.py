@@ -501,9 +501,17 @@ class SmootherConfig:
     gnss_increment_sigma_m: float = 0.4  # east/north
     gnss_increment_sigma_up_m: float = 0.6  # up
     gnss_increment_max_gap_s: float = 10.0  # fixes farther apart share less of their error
-    # The global refinement has the whole block's tie points: the increments add little there and
-    # bent a 7-image block to a turn's GNSS error (0.10 m vs 0.03 m without them).
-    gnss_increments_in_refinement: bool = False
+    # In the global refinement too, nearer the receiver's white noise (0.08/0.15 m per fix in
+    # the simulator, ~0.1 m per step): the block's soft modes (a strip's roll with a sideways
+    # shift, a run bent by a wrong pair) are held by the GNSS shape, not only by 1.5 m priors
+    # that include the offset. Batch LM on the final tie points of the 1000-image surveys:
+    # dense 0.125/0.123/0.069 m -> 0.099/0.090/0.060 m, utility 0.157/0.169/0.123 m ->
+    # 0.136/0.087/0.089 m (off / on at 0.2/0.3 m; on at 0.4/0.6 m: 0.103/0.098/0.059 and
+    # 0.147/0.123/0.111 m). Before the detached-run rules it bent a 7-image block to a turn's
+    # GNSS error (0.10 m vs 0.03 m without them).
+    gnss_increments_in_refinement: bool = True
+    refine_gnss_increment_sigma_m: float = 0.2  # east/north
+    refine_gnss_increment_sigma_up_m: float = 0.3  # up
     # Attitude errors are correlated too (a bias of ~1 deg over minutes): at the prior's own
     # sigma, hundreds of images pin the block's orientation to that bias in the global
     # refinement (118 images: 0.51 m absolute X error at 1x, 0.15 m at 20x, GNSS 0.11 m). A
@@ -573,6 +581,7 @@ class SmootherConfig:
     def __post_init__(self) -> None:
         for name in ('pixel_sigma_px', 'cauchy_k_sigma', 'gnss_sigma_min_m',
                      'gnss_increment_sigma_m', 'gnss_increment_sigma_up_m',
+                     'refine_gnss_increment_sigma_m', 'refine_gnss_increment_sigma_up_m',
                      'gnss_increment_max_gap_s',
                      'attitude_sigma_min_deg', 'landmark_prior_sigma_m',
                      'max_triangulation_error_px', 'bootstrap_triangulation_error_px',
@@ -638,6 +647,12 @@ class DensifyConfig:
     detach_window_images: int = 30  # running median, images each way (flight order)
     detach_deviation_min_m: float = 0.6  # a module is ~1 m; GNSS increments are decimetres
     detach_step_min_m: float = 0.5  # a break: consecutive deviations differ by this at least
+    # ... and once more after the pass and its refinement: a run the pass matched to the block
+    # a module off again (or one dragged off by a wrong pair it linked) is cut loose the same
+    # way and stays so; the block is refined once more. On the 1000-image surveys' final
+    # blocks this detector's runs were the worst cameras (utility: 15 runs, 0.5-1.5 m; dense:
+    # 8 runs, 0.3-1.3 m). A single image so cut keeps no tie point and is not aligned.
+    detach_after_pass: bool = True
     # The images the first pass left unaligned get a pose from their priors and the aligned
     # images around them (the block's local offset from the GNSS and attitude bias), and their
     # pairs are planned like any other (dense 1000-image survey: images 0 and 999, low
@@ -685,7 +700,7 @@ class DensifyConfig:
     def __post_init__(self) -> None:
         check_bool(self, 'enabled')
         check_range(self, 'block_gnss_deviation_max_m', 0.0, 1000.0, low_open=True)
-        check_bool(self, 'detach_runs', 'match_unaligned')
+        check_bool(self, 'detach_runs', 'detach_after_pass', 'match_unaligned')
         check_range(self, 'detach_window_images', 1, 10**6)
         check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'detach_step_min_m', 0.0, 1000.0, low_open=True)

@@ -36,7 +36,9 @@ inside one module. This pass:
    predict both the roof and the ground, and the other surface matches one module off), and
    a pair contradicting the tracks is not linked.
 
-The caller refines the block again afterwards (``Pipeline.finish``).
+The caller refines the block again afterwards (``Pipeline.finish``), then cuts loose for good
+the runs the refined block puts off the GNSS now (:func:`detach_after_pass`, the same detector)
+and refines once more when it cut any.
 """
 
 from __future__ import annotations
@@ -65,6 +67,8 @@ class DensifyStats:
     detached_tracks_split: int = 0  # tracks split between a detached run and the block
     detached_dropped: int = 0  # observations left alone by a split (dropped)
     unaligned_predicted: int = 0  # unaligned images given a pose from the block (match_unaligned)
+    detached_after_runs: int = 0  # runs cut loose after the pass (detach_after_pass)
+    detached_after_images: int = 0
     candidate_pairs: int = 0  # planned: overlapping aligned pairs not matched before
     matched_pairs: int = 0  # matched with at least min_ties ties
     rejected_consensus: int = 0  # the block's difference disagrees with the pairs around it
@@ -383,6 +387,19 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     smoother.release_pixel_index()
     stats.time_s = clock() - t0
     return stats
+
+
+def detach_after_pass(smoother: Smoother, config: DensifyConfig, stats: DensifyStats) -> bool:
+    """After the pass and the refinement that follows it: cut loose the runs the block now puts
+    off the GNSS against their neighbours (:func:`detached_runs`), for good (no pass follows).
+    Counted in ``stats``; True when something was cut (the caller refines again)."""
+    runs = detached_runs(smoother, config)
+    moved = {stamp: pose for run in runs for stamp, pose in run.items()}
+    if not moved:
+        return False
+    smoother.detach(moved)
+    stats.detached_after_runs, stats.detached_after_images = len(runs), len(moved)
+    return True
 
 
 @dataclass(frozen=True)

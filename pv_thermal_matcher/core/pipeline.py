@@ -24,7 +24,7 @@ from .config import (
     replace,
 )
 from .criteria import triangulate
-from .densify import DensifyStats, densify
+from .densify import DensifyStats, densify, detach_after_pass
 from .errors import ConfigError, InputError, PvThermalError
 from .frontend import Frontend
 from .neighbours import yaw_difference_deg
@@ -330,16 +330,28 @@ class Pipeline:
         ``revisit``: the survey's frames again, in flight order (process_bag reads the bag a
         second time). With it and ``densify.enabled``, the guided second pass (core.densify)
         matches the overlapping pairs the window never saw with the refined poses, links
-        their ties into the tracks and refines again; ``densify_stats`` says what it did.
-        Tracks it merges keep the id of the longer one."""
+        their ties into the tracks and refines again, cuts loose the runs the block then puts
+        off the GNSS (``detach_after_pass``) and refines a last time, with the GNSS increments
+        (``gnss_increments_in_refinement``; the refinements before it go without, so a run's
+        step stays visible); ``densify_stats`` says what it did. Tracks it merges keep the id
+        of the longer one."""
         self.frontend.release()
         cfg = self.config
         if cfg.smoother.global_refinement and self.smoother.image_count:
-            up = self.smoother.refine()
+            second_pass = revisit is not None and cfg.densify.enabled
+            # A block searched for detached runs is refined without the GNSS increments (they
+            # spread a run's step into its neighbours); the last refinement has them.
+            up = self.smoother.refine(gnss_increments=False if second_pass else None)
             release_freed_memory()  # the LM's freed GBs, before the exports allocate
-            if revisit is not None and cfg.densify.enabled:
+            if second_pass:
                 self.densify_stats = self._densify(revisit())
                 if self.densify_stats.changed_block:
+                    up = self.smoother.refine(gnss_increments=False)
+                    release_freed_memory()
+                    if cfg.densify.detach_after_pass:
+                        detach_after_pass(self.smoother, cfg.densify, self.densify_stats)
+                if cfg.smoother.gnss_increments_in_refinement \
+                        or self.densify_stats.detached_after_images:
                     up = self.smoother.refine()
                     release_freed_memory()
             # The global solution judges every observation again: its counts replace the

@@ -94,6 +94,7 @@ class _Priors:
     """Which prior terms a solve carries beside the GNSS and attitude priors."""
 
     increments: bool  # GNSS differences of consecutive images (_add_gnss_increments)
+    increment_sigma_m: tuple[float, float]  # ... their sigma (m), east/north and up
     attitude_scale: float  # times each image's attitude prior sigma
     relative_attitude_sigma_deg: float = 0.0  # consecutive images' relative rotation (0: none)
 
@@ -553,7 +554,8 @@ class Smoother:
                 mine = mine[:share]
             chosen.update(mine)
         self._solve(free, sorted(chosen), up, wide=wide, max_iterations=cfg.window_max_iterations,
-                    resolve=False, priors=_Priors(increments=True,
+                    resolve=False, priors=_Priors(increments=True, increment_sigma_m=(
+                        cfg.gnss_increment_sigma_m, cfg.gnss_increment_sigma_up_m),
                                                   attitude_scale=cfg.attitude_sigma_scale))
 
     # ------------------------------------------------------------------------------------------
@@ -823,9 +825,12 @@ class Smoother:
             self._cams[ci].pose = pose
         return counts
 
-    def refine(self) -> SmootherUpdate:
+    def refine(self, *, gnss_increments: bool | None = None) -> SmootherUpdate:
         """Global batch LM over every image, from the incremental solution, with the
         post-adjustment rejection; ``rejected_by_stamp`` tells which images lost what.
+        ``gnss_increments`` overrides ``gnss_increments_in_refinement`` for this call (a
+        refinement whose block is searched for detached runs goes without: the increments
+        spread a run's step into its neighbours).
 
         A window-by-window solution can drift along long strips (metres after ~100 images),
         and LM from a bent block stops in a bent block. When the solution strays from the GNSS
@@ -840,7 +845,7 @@ class Smoother:
         limit = self.config.refine_restart_gnss_rms_m
         if self.gnss_deviation_rms_m() > self.config.refine_from_priors_above_m:
             # Bent by metres: the priors are the better start (see the config).
-            up = self.batch_adjust()
+            up = self.batch_adjust(gnss_increments=gnss_increments)
             up.restarted = True
             up.time_ms = (time.perf_counter() - t0) * 1e3
             return up
@@ -851,10 +856,10 @@ class Smoother:
             t.activate_all()
         # Tracks that could not be triangulated early may have enough aligned views now.
         self._triangulate([tid for tid, t in self._tracks.items() if t.point is None], up)
-        self._global(up, wide=False)
+        self._global(up, wide=False, gnss_increments=gnss_increments)
         if self.gnss_deviation_rms_m() > limit or \
                 self.attitude_deviation_deg() > self.config.refine_restart_attitude_deg:
-            up = self.batch_adjust()
+            up = self.batch_adjust(gnss_increments=gnss_increments)
             up.restarted = True
         up.time_ms = (time.perf_counter() - t0) * 1e3
         return up
@@ -877,7 +882,7 @@ class Smoother:
                   for c in self._cams if c.aligned]
         return float(np.median(angles)) if angles else 0.0
 
-    def batch_adjust(self) -> SmootherUpdate:
+    def batch_adjust(self, *, gnss_increments: bool | None = None) -> SmootherUpdate:
         """Batch LM from the priors on the same tie points: the reference the incremental
         solution and ``refine()`` are measured against. Every pose goes back to its prior, every
         track is triangulated from the priors, then a wide-kernel solve, the real kernel, the
@@ -891,11 +896,11 @@ class Smoother:
             t.point = None
             t.activate_all()
         self._triangulate(list(self._tracks), up)
-        self._global(up, wide=True)
+        self._global(up, wide=True, gnss_increments=gnss_increments)
         up.time_ms = (time.perf_counter() - t0) * 1e3
         return up
 
-    def _global(self, up: SmootherUpdate, *, wide: bool) -> None:
+    def _global(self, up: SmootherUpdate, *, wide: bool, gnss_increments: bool | None) -> None:
         """The global solve on all tie points, or when they exceed ``refine_max_observations``
         on the best-observed ones (an equal share per image: memory and time stay bounded at
         thousands of images); every other tie point is then triangulated again at the adjusted
@@ -909,7 +914,10 @@ class Smoother:
         free = sorted({ci for tid in chosen for ci in self._tracks[tid].active_cams()})
         self._solve(free, chosen, up, wide=wide, max_iterations=cfg.global_max_iterations,
                     resolve=True, priors=_Priors(
-                        increments=cfg.gnss_increments_in_refinement,
+                        increments=(cfg.gnss_increments_in_refinement if gnss_increments is None
+                                    else gnss_increments),
+                        increment_sigma_m=(cfg.refine_gnss_increment_sigma_m,
+                                           cfg.refine_gnss_increment_sigma_up_m),
                         attitude_scale=cfg.refine_attitude_sigma_scale,
                         relative_attitude_sigma_deg=cfg.refine_relative_attitude_sigma_deg))
         picked = set(chosen)
@@ -972,7 +980,7 @@ class Smoother:
             graph.add(gtsam.PoseRotationPrior3D(X(ci), gtsam.Rot3(cam.prior.pose.enu_from_optical),
                                                 gtsam.noiseModel.Isotropic.Sigma(3, rot_sig)))
         if priors.increments:
-            self._add_gnss_increments(graph, free, free_set)
+            self._add_gnss_increments(graph, free, free_set, priors.increment_sigma_m)
         if priors.relative_attitude_sigma_deg > 0:
             self._add_relative_attitudes(graph, free, free_set, priors.relative_attitude_sigma_deg)
         noise = self._pixel_noise_wide if wide else self._pixel_noise
@@ -1001,7 +1009,7 @@ class Smoother:
         return graph, values, used
 
     def _add_gnss_increments(self, graph: gtsam.NonlinearFactorGraph, free: list[int],
-                             free_set: set[int]) -> None:
+                             free_set: set[int], sigma_m: tuple[float, float]) -> None:
         """Consecutive GNSS fixes share most of their error (offset, slow wander): their
         difference is accurate to the white noise. Two free images get a factor on their
         position difference; a free image next to a fixed one gets a GPS factor at the fixed
@@ -1012,14 +1020,13 @@ class Smoother:
         # Huber: where the GNSS difference is off (seen at strip-end turns: a metre in one
         # step) the tie points win instead of being bent to it.
         huber = gtsam.noiseModel.mEstimator.Huber.Create(1.345)
+        horizontal, up = sigma_m
         noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(np.array(
-            [cfg.gnss_increment_sigma_m, cfg.gnss_increment_sigma_m,
-             cfg.gnss_increment_sigma_up_m])))
+            [horizontal, horizontal, up])))
         # The between factor's translation is in image i's frame (x, y ~ horizontal, z ~ down
         # for a nadir camera); its rotation carries no information (sigma of 100 rad).
         between_noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([100.0, 100.0, 100.0, cfg.gnss_increment_sigma_m,
-                      cfg.gnss_increment_sigma_m, cfg.gnss_increment_sigma_up_m])))
+            np.array([100.0, 100.0, 100.0, horizontal, horizontal, up])))
         for ci in free:
             for cj in (ci - 1, ci + 1):
                 if not 0 <= cj < len(self._cams):

@@ -16,8 +16,10 @@ import pytest
 
 from pv_thermal_matcher.core.config import DensifyConfig, SmootherConfig, replace
 from pv_thermal_matcher.core.densify import (
+    DensifyStats,
     _Matched,
     _unconfirmed_turns,
+    detach_after_pass,
     detached_runs,
     unaligned_predictions,
 )
@@ -83,6 +85,7 @@ def test_second_pass_ties_the_strips_the_window_never_paired(runs, survey):
     assert runs[False][0].densify_stats is None
     assert stats.candidate_pairs >= 6 and stats.linked_pairs >= 6 and stats.errors == 0
     assert stats.detached_runs == 0  # nothing aligned on a repetition to cut loose here
+    assert stats.detached_after_runs == 0  # ... nor after the pass
     assert stats.merged > 0  # the same ground point reached from two strips is one track
     before = _cross_strip_pairs(survey.truth, off.tie_points)
     after = _cross_strip_pairs(survey.truth, on.tie_points)
@@ -150,23 +153,43 @@ def _relative_errors_m(smoother, survey, run, around):
     return np.array(out)
 
 
-def test_a_run_aligned_one_module_off_is_found_cut_loose_and_put_back_on_the_gnss():
-    # Synthetic tie points from known geometry; five consecutive images in the middle of the
-    # first strip see every tie 28 px (a module at 40 m) off, as when the first pass aligned
-    # them one module off against everything around them: right among themselves, wrong
-    # with every other image.
-    survey = make_survey(strips=2, per_strip=25, turn_images=0, outlier_fraction=0.0, seed=5)
-    config = SmootherConfig(pixel_sigma_px=0.5, refine_relative_attitude_sigma_deg=1.5)
+RUN = range(8, 13)
+
+
+@pytest.fixture(scope='module')
+def shifted_run_survey():
+    return make_survey(strips=2, per_strip=25, turn_images=0, outlier_fraction=0.0, seed=5)
+
+
+def _shifted_run_block(survey, shift_px: float) -> Smoother:
+    """Synthetic tie points from known geometry, refined; five consecutive images in the
+    middle of the first strip (``RUN``) see every tie ``shift_px`` off (28 px: a module at
+    40 m), as when the first pass aligned them one module off against everything around them:
+    right among themselves, wrong with every other image."""
+    stamps = {survey.images[i].stamp_ns for i in RUN}
+    sm = Smoother(SmootherConfig(pixel_sigma_px=0.5, refine_relative_attitude_sigma_deg=1.5))
+    for im in survey.images:
+        sm.add_image(im.stamp_ns, im.prior, survey.intrinsics,
+                     [dataclasses.replace(o, u_px=o.u_px + shift_px)
+                      if o.stamp_ns in stamps else o for o in im.observations])
+    sm.refine()
+    return sm
+
+
+def _mixed_tracks(sm, stamps):
+    """Tracks seen both by images of ``stamps`` and by others."""
+    return [tp for tp in sm.tie_points()
+            if 0 < len({o.stamp_ns for o in tp.observations} & stamps)
+            < len({o.stamp_ns for o in tp.observations})]
+
+
+def test_a_run_aligned_one_module_off_is_found_cut_loose_and_put_back_on_the_gnss(
+        shifted_run_survey):
+    survey, run = shifted_run_survey, RUN
     order = {im.stamp_ns: i for i, im in enumerate(survey.images)}
-    run = range(8, 13)
     stamps = {survey.images[i].stamp_ns for i in run}
     for shift_px, expected in ((0.0, []), (28.0, [list(run)])):
-        sm = Smoother(config)
-        for im in survey.images:
-            sm.add_image(im.stamp_ns, im.prior, survey.intrinsics,
-                         [dataclasses.replace(o, u_px=o.u_px + shift_px)
-                          if o.stamp_ns in stamps else o for o in im.observations])
-        sm.refine()
+        sm = _shifted_run_block(survey, shift_px)
         found = detached_runs(sm, DensifyConfig())
         assert [sorted(order[s] for s in r) for r in found] == expected
     before = _relative_errors_m(sm, survey, run, (7, 13))
@@ -175,15 +198,29 @@ def test_a_run_aligned_one_module_off_is_found_cut_loose_and_put_back_on_the_gns
     counts = sm.detach(found[0])
     assert counts.images == len(run) and counts.split > 100 and counts.dropped > 0
     # No track is seen both by the run and by the rest any more; the run keeps its own.
-    mixed = [tp for tp in sm.tie_points()
-             if 0 < len({o.stamp_ns for o in tp.observations} & stamps)
-             < len({o.stamp_ns for o in tp.observations})]
-    assert not mixed
+    assert not _mixed_tracks(sm, stamps)
     assert all(c.aligned for c in sm.camera_estimates())
     sm.refine()
     after = _relative_errors_m(sm, survey, run, (7, 13))
     assert np.median(after) < 0.3 and np.median(after) < 0.5 * np.median(before), (before, after)
     assert all(c.aligned for c in sm.camera_estimates())
+
+
+def test_after_the_pass_a_run_still_off_the_gnss_is_cut_loose_for_good(shifted_run_survey):
+    survey = shifted_run_survey
+    stamps = {survey.images[i].stamp_ns for i in RUN}
+    clean, stats = _shifted_run_block(survey, 0.0), DensifyStats()
+    assert not detach_after_pass(clean, DensifyConfig(), stats)
+    assert (stats.detached_after_runs, stats.detached_after_images) == (0, 0)
+    sm = _shifted_run_block(survey, 28.0)
+    assert _mixed_tracks(sm, stamps)
+    assert detach_after_pass(sm, DensifyConfig(), stats)
+    assert (stats.detached_after_runs, stats.detached_after_images) == (1, len(RUN))
+    assert not _mixed_tracks(sm, stamps)
+    sm.refine()
+    after = _relative_errors_m(sm, survey, RUN, (7, 13))
+    assert np.median(after) < 0.3, after
+    assert all(c.aligned for c in sm.camera_estimates())  # the run keeps its own ties
 
 
 def test_an_unaligned_image_is_predicted_from_its_priors_and_the_block_around_it():
