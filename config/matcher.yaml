@@ -181,6 +181,8 @@ matcher_node:
     smoother.refine_gnss_increment_sigma_m: 0.2
     # up
     smoother.refine_gnss_increment_sigma_up_m: 0.3
+    # smoother.refine_gnss_increment_max_turn_deg (float; see PipelineConfig)
+    smoother.refine_gnss_increment_max_turn_deg: 10.0
     # windows
     smoother.attitude_sigma_scale: 1.0
     # global refinement

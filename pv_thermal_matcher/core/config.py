@@ -512,6 +512,11 @@ class SmootherConfig:
     gnss_increments_in_refinement: bool = True
     refine_gnss_increment_sigma_m: float = 0.2  # east/north
     refine_gnss_increment_sigma_up_m: float = 0.3  # up
+    # ... but not across a turn: consecutive attitude priors this far apart (the 7-image test
+    # survey's turn image steps 0.97 m off in its GNSS difference: cameras 0.025/0.017 m
+    # without increments, 0.035/0.126 m with them across the turn, 0.024/0.037 m with them
+    # elsewhere)
+    refine_gnss_increment_max_turn_deg: float = 10.0
     # Attitude errors are correlated too (a bias of ~1 deg over minutes): at the prior's own
     # sigma, hundreds of images pin the block's orientation to that bias in the global
     # refinement (118 images: 0.51 m absolute X error at 1x, 0.15 m at 20x, GNSS 0.11 m). A
@@ -591,6 +596,7 @@ class SmootherConfig:
                      'refine_restart_attitude_deg', 'relative_attitude_max_gap_s'):
             check_range(self, name, 0.0, low_open=True)
         check_range(self, 'refine_relative_attitude_sigma_deg', 0.0, 30.0)
+        check_range(self, 'refine_gnss_increment_max_turn_deg', 0.0, 180.0)
         check_range(self, 'gnss_sigma_scale', 0.1, 100.0)
         check_range(self, 'attitude_sigma_scale', 0.1, 1000.0)
         check_range(self, 'refine_attitude_sigma_scale', 0.1, 1000.0)

@@ -163,7 +163,13 @@ def detached_runs(smoother: Smoother, config: DensifyConfig) -> list[dict[int, C
             lo -= 1
         while hi + 1 < len(cams) and not step[hi] and (half[hi + 1] or seed[hi + 1]):
             hi += 1
-        bounded = lo > 0 and step[lo - 1] and hi < len(cams) - 1 and step[hi]
+        before, after = lo > 0 and step[lo - 1], hi < len(cams) - 1 and step[hi]
+        # At the flight's first or last image a run has no break on that side: it counts as
+        # bounded when its inner side is a break and every image of it is a seed (a module off
+        # is flat; a drag fades towards the flight's end).
+        at_edge = (lo == 0 and after or hi == len(cams) - 1 and before) \
+            and bool(seed[lo:hi + 1].all())
+        bounded = before and after or at_edge
         i = floor = hi + 1
         if not bounded or hi - lo + 1 > 2 * w:
             continue

@@ -95,6 +95,7 @@ class _Priors:
 
     increments: bool  # GNSS differences of consecutive images (_add_gnss_increments)
     increment_sigma_m: tuple[float, float]  # ... their sigma (m), east/north and up
+    increment_max_turn_deg: float  # ... only between images whose attitude priors differ less
     attitude_scale: float  # times each image's attitude prior sigma
     relative_attitude_sigma_deg: float = 0.0  # consecutive images' relative rotation (0: none)
 
@@ -556,6 +557,7 @@ class Smoother:
         self._solve(free, sorted(chosen), up, wide=wide, max_iterations=cfg.window_max_iterations,
                     resolve=False, priors=_Priors(increments=True, increment_sigma_m=(
                         cfg.gnss_increment_sigma_m, cfg.gnss_increment_sigma_up_m),
+                                                  increment_max_turn_deg=180.0,
                                                   attitude_scale=cfg.attitude_sigma_scale))
 
     # ------------------------------------------------------------------------------------------
@@ -918,6 +920,7 @@ class Smoother:
                                     else gnss_increments),
                         increment_sigma_m=(cfg.refine_gnss_increment_sigma_m,
                                            cfg.refine_gnss_increment_sigma_up_m),
+                        increment_max_turn_deg=cfg.refine_gnss_increment_max_turn_deg,
                         attitude_scale=cfg.refine_attitude_sigma_scale,
                         relative_attitude_sigma_deg=cfg.refine_relative_attitude_sigma_deg))
         picked = set(chosen)
@@ -980,7 +983,7 @@ class Smoother:
             graph.add(gtsam.PoseRotationPrior3D(X(ci), gtsam.Rot3(cam.prior.pose.enu_from_optical),
                                                 gtsam.noiseModel.Isotropic.Sigma(3, rot_sig)))
         if priors.increments:
-            self._add_gnss_increments(graph, free, free_set, priors.increment_sigma_m)
+            self._add_gnss_increments(graph, free, free_set, priors)
         if priors.relative_attitude_sigma_deg > 0:
             self._add_relative_attitudes(graph, free, free_set, priors.relative_attitude_sigma_deg)
         noise = self._pixel_noise_wide if wide else self._pixel_noise
@@ -1009,18 +1012,20 @@ class Smoother:
         return graph, values, used
 
     def _add_gnss_increments(self, graph: gtsam.NonlinearFactorGraph, free: list[int],
-                             free_set: set[int], sigma_m: tuple[float, float]) -> None:
+                             free_set: set[int], priors: _Priors) -> None:
         """Consecutive GNSS fixes share most of their error (offset, slow wander): their
         difference is accurate to the white noise. Two free images get a factor on their
         position difference; a free image next to a fixed one gets a GPS factor at the fixed
         one's position plus the GNSS difference. This holds the block's scale and shape where a
-        window (or a strip) has little else to hold them."""
+        window (or a strip) has little else to hold them. Not across a turn (attitude priors
+        more than ``priors.increment_max_turn_deg`` apart): a fix interpolated between two
+        5 Hz fixes cuts the curve, and the simulator's turn images step ~1 m off."""
         cfg = self.config
         gap_ns = cfg.gnss_increment_max_gap_s * 1e9
         # Huber: where the GNSS difference is off (seen at strip-end turns: a metre in one
         # step) the tie points win instead of being bent to it.
         huber = gtsam.noiseModel.mEstimator.Huber.Create(1.345)
-        horizontal, up = sigma_m
+        horizontal, up = priors.increment_sigma_m
         noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(np.array(
             [horizontal, horizontal, up])))
         # The between factor's translation is in image i's frame (x, y ~ horizontal, z ~ down
@@ -1032,7 +1037,9 @@ class Smoother:
                 if not 0 <= cj < len(self._cams):
                     continue
                 a, b = self._cams[min(ci, cj)], self._cams[max(ci, cj)]
-                if b.stamp_ns - a.stamp_ns > gap_ns:
+                if b.stamp_ns - a.stamp_ns > gap_ns or rotation_angle_deg(
+                        a.prior.pose.enu_from_optical, b.prior.pose.enu_from_optical
+                ) > priors.increment_max_turn_deg:
                     continue
                 delta = b.prior.pose.position_enu_m - a.prior.pose.position_enu_m
                 if cj in free_set:

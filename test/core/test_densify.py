@@ -161,18 +161,18 @@ def shifted_run_survey():
     return make_survey(strips=2, per_strip=25, turn_images=0, outlier_fraction=0.0, seed=5)
 
 
-def _shifted_run_block(survey, shift_px: float) -> Smoother:
+def _shifted_run_block(survey, shift_px: float, run: range = RUN) -> Smoother:
     """Synthetic tie points from known geometry, refined; five consecutive images in the
-    middle of the first strip (``RUN``) see every tie ``shift_px`` off (28 px: a module at
+    middle of the first strip (``run``) see every tie ``shift_px`` off (28 px: a module at
     40 m), as when the first pass aligned them one module off against everything around them:
     right among themselves, wrong with every other image."""
-    stamps = {survey.images[i].stamp_ns for i in RUN}
+    stamps = {survey.images[i].stamp_ns for i in run}
     sm = Smoother(SmootherConfig(pixel_sigma_px=0.5, refine_relative_attitude_sigma_deg=1.5))
     for im in survey.images:
         sm.add_image(im.stamp_ns, im.prior, survey.intrinsics,
                      [dataclasses.replace(o, u_px=o.u_px + shift_px)
                       if o.stamp_ns in stamps else o for o in im.observations])
-    sm.refine()
+    sm.refine(gnss_increments=False)  # as the pipeline refines a block it searches for runs
     return sm
 
 
@@ -204,6 +204,17 @@ def test_a_run_aligned_one_module_off_is_found_cut_loose_and_put_back_on_the_gns
     after = _relative_errors_m(sm, survey, run, (7, 13))
     assert np.median(after) < 0.3 and np.median(after) < 0.5 * np.median(before), (before, after)
     assert all(c.aligned for c in sm.camera_estimates())
+
+
+def test_a_run_at_the_end_of_the_flight_needs_a_break_on_its_inner_side_only(
+        shifted_run_survey):
+    survey = shifted_run_survey
+    order = {im.stamp_ns: i for i, im in enumerate(survey.images)}
+    last = range(len(survey.images) - 5, len(survey.images))
+    # 42 px: at the flight's end the block gives way to the run more than in the middle (28 px
+    # there leaves the run's images 0.5 m off, under the seed threshold).
+    found = detached_runs(_shifted_run_block(survey, 42.0, last), DensifyConfig())
+    assert [sorted(order[s] for s in r) for r in found] == [list(last)]
 
 
 def test_after_the_pass_a_run_still_off_the_gnss_is_cut_loose_for_good(shifted_run_survey):
