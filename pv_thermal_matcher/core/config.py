@@ -659,6 +659,10 @@ class DensifyConfig:
     # blocks this detector's runs were the worst cameras (utility: 15 runs, 0.5-1.5 m; dense:
     # 8 runs, 0.3-1.3 m). A single image so cut keeps no tie point and is not aligned.
     detach_after_pass: bool = True
+    # ... in rounds, each followed by a refinement, until a round cuts nothing: a cut can leave
+    # a run tied to the block by one wrong pair only (1000-image utility survey, one round:
+    # images 91-103 held by 103's wrong ties with the next strip, 0.4-1.5 m off).
+    detach_after_pass_rounds: int = 3
     # The images the first pass left unaligned get a pose from their priors and the aligned
     # images around them (the block's local offset from the GNSS and attitude bias), and their
     # pairs are planned like any other (dense 1000-image survey: images 0 and 999, low
@@ -710,6 +714,7 @@ class DensifyConfig:
         check_range(self, 'detach_window_images', 1, 10**6)
         check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'detach_step_min_m', 0.0, 1000.0, low_open=True)
+        check_range(self, 'detach_after_pass_rounds', 1, 100)
         check_range(self, 'shared_tracks_max', 0, 10**6)
         check_range(self, 'pairs_per_image_max', 0, 1000)
         check_range(self, 'gnss_relative_max_m', 0.0, 1000.0, low_open=True)

@@ -69,6 +69,7 @@ class DensifyStats:
     unaligned_predicted: int = 0  # unaligned images given a pose from the block (match_unaligned)
     detached_after_runs: int = 0  # runs cut loose after the pass (detach_after_pass)
     detached_after_images: int = 0
+    detached_after_rounds: int = 0  # rounds of it that cut something
     candidate_pairs: int = 0  # planned: overlapping aligned pairs not matched before
     matched_pairs: int = 0  # matched with at least min_ties ties
     rejected_consensus: int = 0  # the block's difference disagrees with the pairs around it
@@ -398,13 +399,16 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
 def detach_after_pass(smoother: Smoother, config: DensifyConfig, stats: DensifyStats) -> bool:
     """After the pass and the refinement that follows it: cut loose the runs the block now puts
     off the GNSS against their neighbours (:func:`detached_runs`), for good (no pass follows).
-    Counted in ``stats``; True when something was cut (the caller refines again)."""
+    Counted in ``stats`` (added up over rounds); True when something was cut (the caller
+    refines again and may ask again: a cut can leave a run hanging on one wrong pair)."""
     runs = detached_runs(smoother, config)
     moved = {stamp: pose for run in runs for stamp, pose in run.items()}
     if not moved:
         return False
     smoother.detach(moved)
-    stats.detached_after_runs, stats.detached_after_images = len(runs), len(moved)
+    stats.detached_after_runs += len(runs)
+    stats.detached_after_images += len(moved)
+    stats.detached_after_rounds += 1
     return True
 
 

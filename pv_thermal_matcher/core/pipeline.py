@@ -348,10 +348,15 @@ class Pipeline:
                 if self.densify_stats.changed_block:
                     up = self.smoother.refine(gnss_increments=False)
                     release_freed_memory()
-                    if cfg.densify.detach_after_pass:
-                        detach_after_pass(self.smoother, cfg.densify, self.densify_stats)
-                if cfg.smoother.gnss_increments_in_refinement \
-                        or self.densify_stats.detached_after_images:
+                    rounds = cfg.densify.detach_after_pass_rounds \
+                        if cfg.densify.detach_after_pass else 0
+                    for _ in range(rounds):
+                        if not detach_after_pass(self.smoother, cfg.densify,
+                                                 self.densify_stats):
+                            break
+                        up = self.smoother.refine(gnss_increments=False)
+                        release_freed_memory()
+                if cfg.smoother.gnss_increments_in_refinement:
                     up = self.smoother.refine()
                     release_freed_memory()
             # The global solution judges every observation again: its counts replace the
