@@ -228,10 +228,13 @@ def test_after_the_pass_a_run_still_off_the_gnss_is_cut_loose_for_good(shifted_r
     assert detach_after_pass(sm, DensifyConfig(), stats)
     assert (stats.detached_after_runs, stats.detached_after_images) == (1, len(RUN))
     assert not _mixed_tracks(sm, stamps)
-    sm.refine()
+    sm.refine(gnss_increments=False)
     after = _relative_errors_m(sm, survey, RUN, (7, 13))
     assert np.median(after) < 0.3, after
     assert all(c.aligned for c in sm.camera_estimates())  # the run keeps its own ties
+    # The next round (the pipeline asks until one cuts nothing) finds nothing more.
+    assert not detach_after_pass(sm, DensifyConfig(), stats)
+    assert (stats.detached_after_rounds, stats.detached_after_images) == (1, len(RUN))
 
 
 def test_an_unaligned_image_is_predicted_from_its_priors_and_the_block_around_it():
