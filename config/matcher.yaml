@@ -247,8 +247,6 @@ matcher_node:
     densify.detach_deviation_min_m: 0.6
     # a break: consecutive deviations differ by this at least
     densify.detach_step_min_m: 0.5
-    # densify.detach_after_pass (bool; see PipelineConfig)
-    densify.detach_after_pass: true
     # densify.detach_after_pass_rounds (int; see PipelineConfig)
     densify.detach_after_pass_rounds: 3
     # densify.match_unaligned (bool; see PipelineConfig)

@@ -653,15 +653,14 @@ class DensifyConfig:
     detach_window_images: int = 30  # running median, images each way (flight order)
     detach_deviation_min_m: float = 0.6  # a module is ~1 m; GNSS increments are decimetres
     detach_step_min_m: float = 0.5  # a break: consecutive deviations differ by this at least
-    # ... and once more after the pass and its refinement: a run the pass matched to the block
-    # a module off again (or one dragged off by a wrong pair it linked) is cut loose the same
-    # way and stays so; the block is refined once more. On the 1000-image surveys' final
-    # blocks this detector's runs were the worst cameras (utility: 15 runs, 0.5-1.5 m; dense:
-    # 8 runs, 0.3-1.3 m). A single image so cut keeps no tie point and is not aligned.
-    detach_after_pass: bool = True
-    # ... in rounds, each followed by a refinement, until a round cuts nothing: a cut can leave
-    # a run tied to the block by one wrong pair only (1000-image utility survey, one round:
-    # images 91-103 held by 103's wrong ties with the next strip, 0.4-1.5 m off).
+    # ... and again after the pass and its refinement: a run the pass matched to the block a
+    # module off again (or one dragged off by a wrong pair it linked) is cut loose the same way
+    # and stays so, in rounds each followed by a refinement until a round cuts nothing (at
+    # most this many; 0: off). On the 1000-image surveys' final blocks this detector's runs
+    # were the worst cameras (utility: 15 runs, 0.5-1.5 m; dense: 8 runs, 0.3-1.3 m); a cut
+    # can leave a run tied to the block by one wrong pair only (utility, one round: images
+    # 91-103 held by 103's wrong ties with the next strip, 0.4-1.5 m off). A single image so
+    # cut keeps no tie point and is not aligned.
     detach_after_pass_rounds: int = 3
     # The images the first pass left unaligned get a pose from their priors and the aligned
     # images around them (the block's local offset from the GNSS and attitude bias), and their
@@ -710,11 +709,11 @@ class DensifyConfig:
     def __post_init__(self) -> None:
         check_bool(self, 'enabled')
         check_range(self, 'block_gnss_deviation_max_m', 0.0, 1000.0, low_open=True)
-        check_bool(self, 'detach_runs', 'detach_after_pass', 'match_unaligned')
+        check_bool(self, 'detach_runs', 'match_unaligned')
         check_range(self, 'detach_window_images', 1, 10**6)
         check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'detach_step_min_m', 0.0, 1000.0, low_open=True)
-        check_range(self, 'detach_after_pass_rounds', 1, 100)
+        check_range(self, 'detach_after_pass_rounds', 0, 100)
         check_range(self, 'shared_tracks_max', 0, 10**6)
         check_range(self, 'pairs_per_image_max', 0, 1000)
         check_range(self, 'gnss_relative_max_m', 0.0, 1000.0, low_open=True)

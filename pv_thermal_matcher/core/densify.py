@@ -37,8 +37,8 @@ inside one module. This pass:
    a pair contradicting the tracks is not linked.
 
 The caller refines the block again afterwards (``Pipeline.finish``), then cuts loose for good
-the runs the refined block puts off the GNSS now (:func:`detach_after_pass`, the same detector)
-and refines once more when it cut any.
+the runs the refined block puts off the GNSS now (:func:`detach_after_pass`, the same detector),
+in rounds each followed by a refinement until one cuts nothing.
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ class DensifyStats:
     detached_tracks_split: int = 0  # tracks split between a detached run and the block
     detached_dropped: int = 0  # observations left alone by a split (dropped)
     unaligned_predicted: int = 0  # unaligned images given a pose from the block (match_unaligned)
-    detached_after_runs: int = 0  # runs cut loose after the pass (detach_after_pass)
+    detached_after_runs: int = 0  # runs cut loose after the pass (detach_after_pass_rounds)
     detached_after_images: int = 0
     detached_after_rounds: int = 0  # rounds of it that cut something
     candidate_pairs: int = 0  # planned: overlapping aligned pairs not matched before

@@ -331,10 +331,10 @@ class Pipeline:
         second time). With it and ``densify.enabled``, the guided second pass (core.densify)
         matches the overlapping pairs the window never saw with the refined poses, links
         their ties into the tracks and refines again, cuts loose the runs the block then puts
-        off the GNSS (``detach_after_pass``) and refines a last time, with the GNSS increments
-        (``gnss_increments_in_refinement``; the refinements before it go without, so a run's
-        step stays visible); ``densify_stats`` says what it did. Tracks it merges keep the id
-        of the longer one."""
+        off the GNSS (``detach_after_pass_rounds``, each round refined) and refines a last
+        time, with the GNSS increments (``gnss_increments_in_refinement``; the refinements
+        before it go without, so a run's step stays visible); ``densify_stats`` says what it
+        did. Tracks it merges keep the id of the longer one."""
         self.frontend.release()
         cfg = self.config
         if cfg.smoother.global_refinement and self.smoother.image_count:
@@ -348,9 +348,7 @@ class Pipeline:
                 if self.densify_stats.changed_block:
                     up = self.smoother.refine(gnss_increments=False)
                     release_freed_memory()
-                    rounds = cfg.densify.detach_after_pass_rounds \
-                        if cfg.densify.detach_after_pass else 0
-                    for _ in range(rounds):
+                    for _ in range(cfg.densify.detach_after_pass_rounds):
                         if not detach_after_pass(self.smoother, cfg.densify,
                                                  self.densify_stats):
                             break

@@ -290,7 +290,8 @@ def test_a_predicted_turn_image_needs_two_pairs_that_put_it_in_one_place():
 @pytest.mark.parametrize(('field', 'value'), [('detach_window_images', 0),
                                               ('detach_deviation_min_m', 0.0),
                                               ('detach_step_min_m', -1.0),
-                                              ('detach_runs', 'yes'), ('match_unaligned', 1)])
+                                              ('detach_runs', 'yes'), ('match_unaligned', 1),
+                                              ('detach_after_pass_rounds', -1)])
 def test_detach_settings_out_of_range_name_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         DensifyConfig(**{field: value})
