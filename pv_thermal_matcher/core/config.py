@@ -655,12 +655,13 @@ class DensifyConfig:
     detach_step_min_m: float = 0.5  # a break: consecutive deviations differ by this at least
     # ... and again after the pass and its refinement: a run the pass matched to the block a
     # module off again (or one dragged off by a wrong pair it linked) is cut loose the same way
-    # and stays so, in rounds each followed by a refinement until a round cuts nothing (at
-    # most this many; 0: off). On the 1000-image surveys' final blocks this detector's runs
-    # were the worst cameras (utility: 15 runs, 0.5-1.5 m; dense: 8 runs, 0.3-1.3 m); a cut
-    # can leave a run tied to the block by one wrong pair only (utility, one round: images
-    # 91-103 held by 103's wrong ties with the next strip, 0.4-1.5 m off). A single image so
-    # cut keeps no tie point and is not aligned.
+    # and stays so, in rounds each followed by a refinement until a round cuts nothing new (at
+    # most this many; 0: off; a run of images cut in an earlier round is not cut again). On
+    # the 1000-image surveys' final blocks this detector's runs were the worst cameras
+    # (utility: 15 runs, 0.5-1.5 m; dense: 8 runs, 0.3-1.3 m); a cut can leave a run tied to
+    # the block by one wrong pair only (utility, one round: images 91-103 held by 103's wrong
+    # ties with the next strip, 0.4-1.5 m off). A single image so cut keeps no tie point and
+    # is not aligned.
     detach_after_pass_rounds: int = 3
     # The images the first pass left unaligned get a pose from their priors and the aligned
     # images around them (the block's local offset from the GNSS and attitude bias), and their

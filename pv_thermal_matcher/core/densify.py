@@ -396,15 +396,21 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     return stats
 
 
-def detach_after_pass(smoother: Smoother, config: DensifyConfig, stats: DensifyStats) -> bool:
+def detach_after_pass(smoother: Smoother, config: DensifyConfig, stats: DensifyStats,
+                      cut: set[int] | None = None) -> bool:
     """After the pass and the refinement that follows it: cut loose the runs the block now puts
     off the GNSS against their neighbours (:func:`detached_runs`), for good (no pass follows).
     Counted in ``stats`` (added up over rounds); True when something was cut (the caller
-    refines again and may ask again: a cut can leave a run hanging on one wrong pair)."""
-    runs = detached_runs(smoother, config)
+    refines again and may ask again: a cut can leave a run hanging on one wrong pair).
+    ``cut``: the stamps cut in earlier rounds (updated); a run made of them only is an island
+    already, which its own GNSS priors may hold off the block's offset again (dense 1000-image
+    survey: images 699-705 found in every round, two refinements that changed nothing)."""
+    cut = set() if cut is None else cut
+    runs = [run for run in detached_runs(smoother, config) if not set(run) <= cut]
     moved = {stamp: pose for run in runs for stamp, pose in run.items()}
     if not moved:
         return False
+    cut.update(moved)
     smoother.detach(moved)
     stats.detached_after_runs += len(runs)
     stats.detached_after_images += len(moved)

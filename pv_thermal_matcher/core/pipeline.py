@@ -348,9 +348,10 @@ class Pipeline:
                 if self.densify_stats.changed_block:
                     up = self.smoother.refine(gnss_increments=False)
                     release_freed_memory()
+                    cut: set[int] = set()
                     for _ in range(cfg.densify.detach_after_pass_rounds):
                         if not detach_after_pass(self.smoother, cfg.densify,
-                                                 self.densify_stats):
+                                                 self.densify_stats, cut):
                             break
                         up = self.smoother.refine(gnss_increments=False)
                         release_freed_memory()

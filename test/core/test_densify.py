@@ -24,7 +24,7 @@ from pv_thermal_matcher.core.densify import (
     unaligned_predictions,
 )
 from pv_thermal_matcher.core.errors import ConfigError
-from pv_thermal_matcher.core.geometry import rotation_angle_deg
+from pv_thermal_matcher.core.geometry import CameraPose, rotation_angle_deg
 from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
 from pv_thermal_matcher.core.smoother import Smoother
 from pv_thermal_matcher.io.exports import tie_rows
@@ -235,6 +235,22 @@ def test_after_the_pass_a_run_still_off_the_gnss_is_cut_loose_for_good(shifted_r
     # The next round (the pipeline asks until one cuts nothing) finds nothing more.
     assert not detach_after_pass(sm, DensifyConfig(), stats)
     assert (stats.detached_after_rounds, stats.detached_after_images) == (1, len(RUN))
+
+
+def test_a_run_cut_for_good_in_an_earlier_round_is_not_cut_again(shifted_run_survey):
+    survey = shifted_run_survey
+    stamps = {survey.images[i].stamp_ns for i in RUN}
+    sm, stats, cut = _shifted_run_block(survey, 28.0), DensifyStats(), set()
+    assert detach_after_pass(sm, DensifyConfig(), stats, cut)
+    assert cut == stamps
+    # The island drifts off the block's offset again (its own priors may hold it there).
+    est = {e.stamp_ns: e.pose for e in sm.camera_estimates()}
+    sm.detach({s: CameraPose(est[s].position_enu_m + np.array([1.0, 0.0, 0.0]),
+                             est[s].enu_from_optical) for s in stamps})
+    assert [set(r) for r in detached_runs(sm, DensifyConfig())] == [stamps]
+    assert not detach_after_pass(sm, DensifyConfig(), stats, cut)  # nothing new: no round
+    assert (stats.detached_after_rounds, stats.detached_after_images) == (1, len(RUN))
+    assert detach_after_pass(sm, DensifyConfig(), stats)  # without the record it would cut
 
 
 def test_an_unaligned_image_is_predicted_from_its_priors_and_the_block_around_it():
