@@ -249,6 +249,8 @@ matcher_node:
     densify.detach_step_min_m: 0.5
     # densify.detach_after_pass_rounds (int; see PipelineConfig)
     densify.detach_after_pass_rounds: 3
+    # densify.detach_rounds_without_pass (int; see PipelineConfig)
+    densify.detach_rounds_without_pass: 3
     # densify.match_unaligned (bool; see PipelineConfig)
     densify.match_unaligned: true
     # a pair sharing more tracks than this was matched already

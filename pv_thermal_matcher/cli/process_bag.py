@@ -274,6 +274,9 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
         notes.append(f'second pass (guided by the refined block): {ds.linked_pairs} of '
                      f'{ds.candidate_pairs} unmatched overlapping pairs linked, '
                      f'{ds.linked_ties} ties ({ds.merged} track merges), {ds.time_s:.0f} s')
+    if ds is not None and ds.detached_after_runs:
+        notes.append(f'cut loose for good: {ds.detached_after_runs} runs of images off the GNSS '
+                     f'against their neighbours ({ds.detached_after_images} images)')
     probe = run.pipeline.flight_height_probe
     if probe is not None and probe.applied:
         notes.append(f'flight height measured from the first pairs: {probe.measured_m:.1f} m '

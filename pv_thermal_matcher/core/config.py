@@ -663,6 +663,12 @@ class DensifyConfig:
     # ties with the next strip, 0.4-1.5 m off). A single image so cut keeps no tie point and
     # is not aligned.
     detach_after_pass_rounds: int = 3
+    # The same cut where no pass runs (the live node keeps no images to read again): rounds of
+    # the detector after the first refinement (then refined without the increments), then the
+    # last refinement with them; 0: off (the one refinement, with the increments). 1000-image
+    # utility survey without the pass: pair precision 97.0 -> 99.3 %, cameras 0.201/0.156/0.261
+    # -> 0.167/0.157/0.260 m, 998 -> 997 aligned, refinement 249 -> 314 s.
+    detach_rounds_without_pass: int = 3
     # The images the first pass left unaligned get a pose from their priors and the aligned
     # images around them (the block's local offset from the GNSS and attitude bias), and their
     # pairs are planned like any other (dense 1000-image survey: images 0 and 999, low
@@ -715,6 +721,7 @@ class DensifyConfig:
         check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'detach_step_min_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'detach_after_pass_rounds', 0, 100)
+        check_range(self, 'detach_rounds_without_pass', 0, 100)
         check_range(self, 'shared_tracks_max', 0, 10**6)
         check_range(self, 'pairs_per_image_max', 0, 1000)
         check_range(self, 'gnss_relative_max_m', 0.0, 1000.0, low_open=True)

@@ -28,7 +28,7 @@ from .densify import DensifyStats, densify, detach_after_pass
 from .errors import ConfigError, InputError, PvThermalError
 from .frontend import Frontend
 from .neighbours import yaw_difference_deg
-from .smoother import Smoother, release_freed_memory
+from .smoother import Smoother, SmootherUpdate, release_freed_memory
 from .types import Frame, FrameResult, FrameStats, SurveyResult
 
 
@@ -334,30 +334,33 @@ class Pipeline:
         off the GNSS (``detach_after_pass_rounds``, each round refined) and refines a last
         time, with the GNSS increments (``gnss_increments_in_refinement``; the refinements
         before it go without, so a run's step stays visible); ``densify_stats`` says what it
-        did. Tracks it merges keep the id of the longer one."""
+        did. Tracks it merges keep the id of the longer one. Without ``revisit`` (the live
+        node) and with ``densify.detach_rounds_without_pass``, the detector's rounds run
+        after the first refinement the same way, and then the last refinement."""
         self.frontend.release()
         cfg = self.config
         if cfg.smoother.global_refinement and self.smoother.image_count:
             second_pass = revisit is not None and cfg.densify.enabled
+            # Without the images again (the live node) the runs can still be cut for good.
+            cut_only = not second_pass and cfg.densify.detach_rounds_without_pass > 0
             # A block searched for detached runs is refined without the GNSS increments (they
             # spread a run's step into its neighbours); the last refinement has them.
-            up = self.smoother.refine(gnss_increments=False if second_pass else None)
+            searched = second_pass or cut_only
+            up = self.smoother.refine(gnss_increments=False if searched else None)
             release_freed_memory()  # the LM's freed GBs, before the exports allocate
             if second_pass:
                 self.densify_stats = self._densify(revisit())
                 if self.densify_stats.changed_block:
                     up = self.smoother.refine(gnss_increments=False)
                     release_freed_memory()
-                    cut: set[int] = set()
-                    for _ in range(cfg.densify.detach_after_pass_rounds):
-                        if not detach_after_pass(self.smoother, cfg.densify,
-                                                 self.densify_stats, cut):
-                            break
-                        up = self.smoother.refine(gnss_increments=False)
-                        release_freed_memory()
-                if cfg.smoother.gnss_increments_in_refinement:
-                    up = self.smoother.refine()
-                    release_freed_memory()
+                    up = self._cut_for_good(cfg.densify.detach_after_pass_rounds, up)
+            elif cut_only:
+                self.densify_stats = DensifyStats(
+                    skipped='no second pass (only the cut of detached runs)')
+                up = self._cut_for_good(cfg.densify.detach_rounds_without_pass, up)
+            if searched and cfg.smoother.gnss_increments_in_refinement:
+                up = self.smoother.refine()
+                release_freed_memory()
             # The global solution judges every observation again: its counts replace the
             # window counts made against partial solutions.
             for stamp, stats in self._stats.items():
@@ -367,6 +370,18 @@ class Pipeline:
             if cam.stamp_ns in self._stats:
                 self._stats[cam.stamp_ns].aligned = cam.aligned
         return SurveyResult(cameras, self.smoother.tie_points(), tuple(self._stats.values()))
+
+    def _cut_for_good(self, rounds: int, up: SmootherUpdate) -> SmootherUpdate:
+        """Rounds of the detached-run detector on the refined block, each cut refined (without
+        the GNSS increments), until one cuts nothing new; counted in ``densify_stats``."""
+        cut: set[int] = set()
+        for _ in range(rounds):
+            if not detach_after_pass(self.smoother, self.config.densify, self.densify_stats,
+                                     cut):
+                break
+            up = self.smoother.refine(gnss_increments=False)
+            release_freed_memory()
+        return up
 
     def _densify(self, frames: Iterable[Frame]) -> DensifyStats:
         """The second pass with a front end that predicts from the refined poses."""

@@ -357,6 +357,11 @@ class MatcherNode(Node):
         try:
             if cfg.finish_on_shutdown:
                 survey = self._pipeline.finish()
+                ds = self._pipeline.densify_stats
+                if ds is not None and ds.detached_after_runs:
+                    self.get_logger().info(
+                        f'final refinement: {ds.detached_after_runs} runs of images off the GNSS '
+                        f'against their neighbours cut loose ({ds.detached_after_images} images)')
                 now = self.get_clock().now().nanoseconds
                 outputs = self._encoder.encode_survey(survey, stamp_ns=now)
                 for out in outputs:

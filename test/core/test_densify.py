@@ -82,7 +82,7 @@ def _cross_strip_pairs(truth, tie_points):
 def test_second_pass_ties_the_strips_the_window_never_paired(runs, survey):
     (_, off), (pipe, on) = runs[False], runs[True]
     stats = pipe.densify_stats
-    assert runs[False][0].densify_stats is None
+    assert runs[False][0].densify_stats.linked_pairs == 0  # off: the cut of runs only
     assert stats.candidate_pairs >= 6 and stats.linked_pairs >= 6 and stats.errors == 0
     assert stats.detached_runs == 0  # nothing aligned on a repetition to cut loose here
     assert stats.detached_after_runs == 0  # ... nor after the pass
@@ -137,7 +137,10 @@ def test_without_the_images_again_there_is_no_second_pass(frames):
     for f in frames[:6]:
         pipe.process(f)
     pipe.finish()
-    assert pipe.densify_stats is None
+    stats = pipe.densify_stats  # the detector's cut only (detach_rounds_without_pass)
+    assert 'no second pass' in stats.skipped
+    assert stats.images_described == stats.candidate_pairs == stats.linked_pairs == 0
+    assert stats.detached_after_runs == 0  # a clean block: nothing cut
 
 
 def _relative_errors_m(smoother, survey, run, around):
@@ -161,18 +164,20 @@ def shifted_run_survey():
     return make_survey(strips=2, per_strip=25, turn_images=0, outlier_fraction=0.0, seed=5)
 
 
-def _shifted_run_block(survey, shift_px: float, run: range = RUN) -> Smoother:
-    """Synthetic tie points from known geometry, refined; five consecutive images in the
-    middle of the first strip (``run``) see every tie ``shift_px`` off (28 px: a module at
-    40 m), as when the first pass aligned them one module off against everything around them:
-    right among themselves, wrong with every other image."""
+def _shifted_run_block(survey, shift_px: float, run: range = RUN, *,
+                       refined: bool = True) -> Smoother:
+    """Synthetic tie points from known geometry, refined (unless ``refined`` is false); five
+    consecutive images in the middle of the first strip (``run``) see every tie ``shift_px``
+    off (28 px: a module at 40 m), as when the first pass aligned them one module off against
+    everything around them: right among themselves, wrong with every other image."""
     stamps = {survey.images[i].stamp_ns for i in run}
     sm = Smoother(SmootherConfig(pixel_sigma_px=0.5, refine_relative_attitude_sigma_deg=1.5))
     for im in survey.images:
         sm.add_image(im.stamp_ns, im.prior, survey.intrinsics,
                      [dataclasses.replace(o, u_px=o.u_px + shift_px)
                       if o.stamp_ns in stamps else o for o in im.observations])
-    sm.refine(gnss_increments=False)  # as the pipeline refines a block it searches for runs
+    if refined:
+        sm.refine(gnss_increments=False)  # as the pipeline refines a block it searches for runs
     return sm
 
 
@@ -253,6 +258,27 @@ def test_a_run_cut_for_good_in_an_earlier_round_is_not_cut_again(shifted_run_sur
     assert detach_after_pass(sm, DensifyConfig(), stats)  # without the record it would cut
 
 
+def test_without_the_images_again_runs_can_still_be_cut_for_good(shifted_run_survey):
+    # The live node's finish: no second pass, but the detector's rounds when asked.
+    survey = shifted_run_survey
+    stamps = {survey.images[i].stamp_ns for i in RUN}
+    for rounds in (0, 3):
+        pipe = Pipeline(replace(PipelineConfig(),
+                                densify=DensifyConfig(detach_rounds_without_pass=rounds)))
+        pipe.smoother = _shifted_run_block(survey, 28.0, refined=False)
+        final = pipe.finish()
+        after = _relative_errors_m(pipe.smoother, survey, RUN, (7, 13))
+        if rounds == 0:
+            assert pipe.densify_stats is None and _mixed_tracks(pipe.smoother, stamps)
+            assert np.median(after) > 0.5  # held a module off its neighbours
+            continue
+        stats = pipe.densify_stats
+        assert (stats.detached_after_runs, stats.detached_after_images) == (1, len(RUN))
+        assert stats.linked_pairs == 0 and not _mixed_tracks(pipe.smoother, stamps)
+        assert np.median(after) < 0.3, after
+        assert all(c.aligned for c in final.cameras)
+
+
 def test_an_unaligned_image_is_predicted_from_its_priors_and_the_block_around_it():
     # One image of the synthetic survey has no tie points: it keeps its prior, whose GNSS
     # carries the survey's common offset (metres), and is not aligned. Its predicted pose
@@ -307,7 +333,8 @@ def test_a_predicted_turn_image_needs_two_pairs_that_put_it_in_one_place():
                                               ('detach_deviation_min_m', 0.0),
                                               ('detach_step_min_m', -1.0),
                                               ('detach_runs', 'yes'), ('match_unaligned', 1),
-                                              ('detach_after_pass_rounds', -1)])
+                                              ('detach_after_pass_rounds', -1),
+                                              ('detach_rounds_without_pass', 101)])
 def test_detach_settings_out_of_range_name_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         DensifyConfig(**{field: value})
