@@ -1032,12 +1032,13 @@ class Smoother:
         # for a nadir camera); its rotation carries no information (sigma of 100 rad).
         between_noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(
             np.array([100.0, 100.0, 100.0, horizontal, horizontal, up])))
+        turns_limited = priors.increment_max_turn_deg < 180.0  # no angle exceeds 180 deg
         for ci in free:
             for cj in (ci - 1, ci + 1):
                 if not 0 <= cj < len(self._cams):
                     continue
                 a, b = self._cams[min(ci, cj)], self._cams[max(ci, cj)]
-                if b.stamp_ns - a.stamp_ns > gap_ns or rotation_angle_deg(
+                if b.stamp_ns - a.stamp_ns > gap_ns or turns_limited and rotation_angle_deg(
                         a.prior.pose.enu_from_optical, b.prior.pose.enu_from_optical
                 ) > priors.increment_max_turn_deg:
                     continue
