@@ -251,6 +251,14 @@ matcher_node:
     densify.detach_after_pass_rounds: 3
     # densify.detach_rounds_without_pass (int; see PipelineConfig)
     densify.detach_rounds_without_pass: 3
+    # densify.split_pairs (bool; see PipelineConfig)
+    densify.split_pairs: true
+    # densify.split_pair_gap_s (float; see PipelineConfig)
+    densify.split_pair_gap_s: 20.0
+    # densify.split_pair_min_m (float; see PipelineConfig)
+    densify.split_pair_min_m: 1.0
+    # densify.split_pair_factor (float; see PipelineConfig)
+    densify.split_pair_factor: 3.0
     # densify.match_unaligned (bool; see PipelineConfig)
     densify.match_unaligned: true
     # a pair sharing more tracks than this was matched already

@@ -277,6 +277,9 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
     if ds is not None and ds.detached_after_runs:
         notes.append(f'cut loose for good: {ds.detached_after_runs} runs of images off the GNSS '
                      f'against their neighbours ({ds.detached_after_images} images)')
+    if ds is not None and ds.split_tracks:
+        notes.append(f'split: {ds.split_tracks} tracks of {ds.split_pairs} image pairs tied '
+                     f'against the GNSS (> {ds.split_limit_m:.2f} m)')
     probe = run.pipeline.flight_height_probe
     if probe is not None and probe.applied:
         notes.append(f'flight height measured from the first pairs: {probe.measured_m:.1f} m '

@@ -669,6 +669,19 @@ class DensifyConfig:
     # utility survey without the pass: pair precision 97.0 -> 99.3 %, cameras 0.201/0.156/0.261
     # -> 0.167/0.157/0.260 m, 998 -> 997 aligned, refinement 249 -> 314 s.
     detach_rounds_without_pass: int = 3
+    # Pairs tied against the GNSS: where the first pass tied two strips a row off, the block
+    # bends both towards each other, smoothly (no break for the run detector: on the
+    # 3758-image survey stretches of adjacent strips 2-3 m off the GNSS in opposite
+    # directions). Two images more than ``split_pair_gap_s`` apart (two passes over the
+    # ground) that the block ties together but puts apart, relative to each other, otherwise
+    # than the GNSS does (east/north) by more than ``split_pair_min_m`` and more than
+    # ``split_pair_factor`` times the median of that over all such pairs (the GNSS's wander
+    # between strips) have their tracks split between them (Smoother.split_pairs), before the
+    # pass (then refined) and in each round of the cut after it or without it.
+    split_pairs: bool = True
+    split_pair_gap_s: float = 20.0
+    split_pair_min_m: float = 1.0
+    split_pair_factor: float = 3.0
     # The images the first pass left unaligned get a pose from their priors and the aligned
     # images around them (the block's local offset from the GNSS and attitude bias), and their
     # pairs are planned like any other (dense 1000-image survey: images 0 and 999, low
@@ -716,12 +729,15 @@ class DensifyConfig:
     def __post_init__(self) -> None:
         check_bool(self, 'enabled')
         check_range(self, 'block_gnss_deviation_max_m', 0.0, 1000.0, low_open=True)
-        check_bool(self, 'detach_runs', 'match_unaligned')
+        check_bool(self, 'detach_runs', 'match_unaligned', 'split_pairs')
         check_range(self, 'detach_window_images', 1, 10**6)
         check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'detach_step_min_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'detach_after_pass_rounds', 0, 100)
         check_range(self, 'detach_rounds_without_pass', 0, 100)
+        check_range(self, 'split_pair_min_m', 0.0, 1000.0, low_open=True)
+        check_range(self, 'split_pair_factor', 0.0, 1000.0)
+        check_range(self, 'split_pair_gap_s', 0.0, 10**6)
         check_range(self, 'shared_tracks_max', 0, 10**6)
         check_range(self, 'pairs_per_image_max', 0, 1000)
         check_range(self, 'gnss_relative_max_m', 0.0, 1000.0, low_open=True)

@@ -70,6 +70,10 @@ class DensifyStats:
     detached_after_runs: int = 0  # runs cut loose after the pass (detach_after_pass_rounds)
     detached_after_images: int = 0
     detached_after_rounds: int = 0  # rounds of it that cut something
+    split_pairs: int = 0  # image pairs tied against the GNSS, their tracks split (split_pairs)
+    split_tracks: int = 0
+    split_dropped: int = 0  # observations left alone by those splits (dropped)
+    split_limit_m: float = 0.0  # the disagreement above which a pair was split (last round)
     candidate_pairs: int = 0  # planned: overlapping aligned pairs not matched before
     matched_pairs: int = 0  # matched with at least min_ties ties
     rejected_consensus: int = 0  # the block's difference disagrees with the pairs around it
@@ -189,6 +193,43 @@ def detached_runs(smoother: Smoother, config: DensifyConfig) -> list[dict[int, C
     return runs
 
 
+def disagreeing_pairs(smoother: Smoother, config: DensifyConfig
+                      ) -> tuple[list[tuple[int, int]], float]:
+    """The image pairs more than ``split_pair_gap_s`` apart (two passes over the ground:
+    adjacent strips) that the block ties together (shared tracks) but puts apart, relative to
+    each other, differently from the GNSS (east/north) by more than the limit: the larger of
+    ``split_pair_min_m`` and ``split_pair_factor`` times the median of that disagreement over
+    all of them (the GNSS's wander between strips). Pairs closer in time are the run
+    detector's: where a run broke off its strip, the right ties across the break disagree too.
+    Returns the pairs (stamps) and the limit."""
+    gap_ns = config.split_pair_gap_s * 1e9
+    tied = [p for p in smoother.tied_pairs() if p[1] - p[0] > gap_ns]
+    if not tied:
+        return [], config.split_pair_min_m
+    est = {c.stamp_ns: c.pose.position_enu_m for c in smoother.camera_estimates() if c.aligned}
+    # Block minus GNSS per image; a pair's disagreement is the difference of its two.
+    off = {s: p - smoother.prior(s).pose.position_enu_m for s, p in est.items()}
+    disagreement = np.linalg.norm(np.array([off[b] - off[a] for a, b in tied])[:, :2], axis=1)
+    limit = max(config.split_pair_min_m, config.split_pair_factor * float(np.median(disagreement)))
+    return [tied[k] for k in np.nonzero(disagreement > limit)[0]], limit
+
+
+def split_disagreeing(smoother: Smoother, config: DensifyConfig, stats: DensifyStats) -> bool:
+    """Split the tracks of the pairs :func:`disagreeing_pairs` finds (``split_pairs``),
+    counted in ``stats`` (added up over rounds); True when a track was split (the caller
+    refines again)."""
+    if not config.split_pairs:
+        return False
+    pairs, stats.split_limit_m = disagreeing_pairs(smoother, config)
+    if not pairs:
+        return False
+    counts = smoother.split_pairs(pairs)
+    stats.split_pairs += len(pairs)
+    stats.split_tracks += counts.split
+    stats.split_dropped += counts.dropped
+    return counts.split > 0
+
+
 def _block_offsets(smoother: Smoother) -> tuple[list, np.ndarray]:
     """The aligned camera estimates in flight order and the block's offset from the GNSS at
     each (estimate minus prior position, (N, 3) ENU m)."""
@@ -304,14 +345,17 @@ def plan_pairs(smoother: Smoother, poses: Mapping[int, CameraPose],
 
 def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
             config: DensifyConfig, *, turns: Mapping[int, bool], overlap_min: float,
-            ground_height_m: float, clock: Callable[[], float] = time.perf_counter
+            ground_height_m: float, clock: Callable[[], float] = time.perf_counter,
+            stats: DensifyStats | None = None, deviation_m: float | None = None
             ) -> DensifyStats:
     """Run the second pass (module doc) on a refined ``smoother``; ``frontend`` is configured
     for refined predictions (its matching sigmas and search radii from ``config``), ``frames``
     are the survey's images again (other stamps are skipped), ``turns`` the strip-end turn
-    flags of the first pass. Never raises for a bad image or pair: counted in ``errors``."""
+    flags of the first pass; ``stats``: the counts so far (a split before the pass);
+    ``deviation_m``: the block's deviation from the GNSS to gate the matching on (default:
+    the block's now). Never raises for a bad image or pair: counted in ``errors``."""
     t0 = clock()
-    stats = DensifyStats()
+    stats = DensifyStats() if stats is None else stats
     runs = detached_runs(smoother, config) if config.detach_runs else []
     moved = {stamp: pose for run in runs for stamp, pose in run.items()}
     lost = unaligned_predictions(smoother, config) if config.match_unaligned else {}
@@ -323,7 +367,10 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
         stats.unaligned_predicted = len(lost)
         stats.detached_tracks_split, stats.detached_dropped = counts.split, counts.dropped
         moved.update(lost)
-    deviation = smoother.gnss_deviation_rms_m()
+    # The block the first pass left (before the split of pairs tied against the GNSS, when
+    # the caller made one): a block that had to be pulled back onto the GNSS predicted pairs
+    # a row off (3758-image survey, gated on the split block: pair precision 99.1 -> 86.0 %).
+    deviation = smoother.gnss_deviation_rms_m() if deviation_m is None else deviation_m
     if deviation > config.block_gnss_deviation_max_m:
         stats.skipped = (f'the refined block strays {deviation:.2f} m from the GNSS track '
                          f'(> block_gnss_deviation_max_m {config.block_gnss_deviation_max_m})')
@@ -408,14 +455,14 @@ def detach_after_pass(smoother: Smoother, config: DensifyConfig, stats: DensifyS
     cut = set() if cut is None else cut
     runs = [run for run in detached_runs(smoother, config) if not set(run) <= cut]
     moved = {stamp: pose for run in runs for stamp, pose in run.items()}
-    if not moved:
-        return False
-    cut.update(moved)
-    smoother.detach(moved)
-    stats.detached_after_runs += len(runs)
-    stats.detached_after_images += len(moved)
-    stats.detached_after_rounds += 1
-    return True
+    if moved:
+        cut.update(moved)
+        smoother.detach(moved)
+        stats.detached_after_runs += len(runs)
+        stats.detached_after_images += len(moved)
+        stats.detached_after_rounds += 1
+    split = split_disagreeing(smoother, config, stats)
+    return bool(moved) or split
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ from .config import (
     replace,
 )
 from .criteria import triangulate
-from .densify import DensifyStats, densify, detach_after_pass
+from .densify import DensifyStats, densify, detach_after_pass, split_disagreeing
 from .errors import ConfigError, InputError, PvThermalError
 from .frontend import Frontend
 from .neighbours import yaw_difference_deg
@@ -348,15 +348,22 @@ class Pipeline:
             searched = second_pass or cut_only
             up = self.smoother.refine(gnss_increments=False if searched else None)
             release_freed_memory()  # the LM's freed GBs, before the exports allocate
+            stats = DensifyStats()
+            first_deviation_m = self.smoother.gnss_deviation_rms_m()  # the pass's gate
+            if searched and split_disagreeing(self.smoother, cfg.densify, stats):
+                # Strips tied a row off bend towards each other: refined apart first, so the
+                # run detector and the pass's gate see the block the GNSS holds.
+                up = self.smoother.refine(gnss_increments=False)
+                release_freed_memory()
             if second_pass:
-                self.densify_stats = self._densify(revisit())
+                self.densify_stats = self._densify(revisit(), stats, first_deviation_m)
                 if self.densify_stats.changed_block:
                     up = self.smoother.refine(gnss_increments=False)
                     release_freed_memory()
                     up = self._cut_for_good(cfg.densify.detach_after_pass_rounds, up)
             elif cut_only:
-                self.densify_stats = DensifyStats(
-                    skipped='no second pass (only the cut of detached runs)')
+                stats.skipped = 'no second pass (only the cut of detached runs)'
+                self.densify_stats = stats
                 up = self._cut_for_good(cfg.densify.detach_rounds_without_pass, up)
             if searched and cfg.smoother.gnss_increments_in_refinement:
                 up = self.smoother.refine()
@@ -383,7 +390,8 @@ class Pipeline:
             release_freed_memory()
         return up
 
-    def _densify(self, frames: Iterable[Frame]) -> DensifyStats:
+    def _densify(self, frames: Iterable[Frame], stats: DensifyStats,
+                 deviation_m: float) -> DensifyStats:
         """The second pass with a front end that predicts from the refined poses."""
         dc, fc = self.config.densify, self.config.frontend
         matching = replace(fc.matching, relative_position_sigma_m=dc.relative_position_sigma_m,
@@ -394,4 +402,5 @@ class Pipeline:
         turns = {s: st.strip_end_turn for s, st in self._stats.items()}
         ground = self._ground_height_m if self._ground_height_m is not None else 0.0
         return densify(self.smoother, frontend, frames, dc, turns=turns,
-                       overlap_min=fc.criteria.footprint_overlap_min, ground_height_m=ground)
+                       overlap_min=fc.criteria.footprint_overlap_min, ground_height_m=ground,
+                       stats=stats, deviation_m=deviation_m)

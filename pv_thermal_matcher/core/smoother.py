@@ -43,7 +43,7 @@ import math
 import re
 import time
 from array import array
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -181,6 +181,39 @@ class _Track:
 
     def active_cams(self) -> list[int]:
         return [c for c, a in zip(self.cams, self.active) if a]
+
+
+def _conflict_free_groups(cams: Sequence[int], cut: Mapping[int, set[int]]
+                          ) -> list[list[int]]:
+    """A track's observations (indices into ``cams``, its camera per observation, cameras
+    in arrival order) in groups without a ``cut`` pair of cameras inside. The observations in
+    a cut pair are grouped first: the first group is all of them less, one by one, the one
+    with the most cut partners left in it; the removed ones are grouped the same way. Every
+    other observation then joins the group of the nearest camera in arrival order (its own
+    pass over the ground: an image of strip 1 beside a stretch tied a row off to strip 0
+    stays with its strip)."""
+    involved = [k for k in range(len(cams))
+                if cams[k] in cut and cut[cams[k]].intersection(cams)]
+    groups: list[list[int]] = []
+    rest = involved
+    while rest:
+        group, rest = rest, []
+        while True:
+            conflicts = [sum(cams[j] in cut.get(cams[k], ()) for j in group) for k in group]
+            worst = max(range(len(group)), key=conflicts.__getitem__)
+            if not conflicts[worst]:
+                break
+            rest.append(group.pop(worst))
+        groups.append(group)
+        rest.sort()
+    if not groups:
+        return [list(range(len(cams)))]
+    home = {k: g for g, group in enumerate(groups) for k in group}
+    for k in range(len(cams)):
+        if k not in home:
+            nearest = min(home, key=lambda j: abs(cams[j] - cams[k]))
+            groups[home[nearest]].append(k)
+    return [sorted(group) for group in groups]
 
 
 def _pose3(pose: CameraPose) -> gtsam.Pose3:
@@ -809,22 +842,77 @@ class Smoother:
                 continue
             self._tracks[tid] = t.subset([k for k, c in enumerate(t.cams) if c not in cut])
             counts.split += 1
-            if len(inside) >= 2:
-                new = self._new_track_id()
-                self._tracks[new] = t.subset(inside)
-                touched.append(new)
-                for k in inside:
-                    tracks = self._cams[t.cams[k]].tracks
-                    tracks[tracks.index(tid)] = new
-            else:
-                for k in inside:
-                    self._cams[t.cams[k]].tracks.remove(tid)
-                counts.dropped += len(inside)
+            self._split_off(tid, t, inside, touched, counts)
         self.release_pixel_index()
         self._triangulate(touched, SmootherUpdate())
         self._update_aligned(range(len(self._cams)))
         for ci, pose in cut.items():
             self._cams[ci].pose = pose
+        return counts
+
+    def _split_off(self, tid: int, old: _Track, ks: list[int], touched: list[int],
+                   counts: DetachCounts) -> None:
+        """Observations ``ks`` of track ``tid`` (as it was: ``old``) leave it: a new track of
+        their own (``touched``), or dropped when only one is left (``counts``)."""
+        if len(ks) >= 2:
+            new = self._new_track_id()
+            self._tracks[new] = old.subset(ks)
+            touched.append(new)
+            for k in ks:
+                tracks = self._cams[old.cams[k]].tracks
+                tracks[tracks.index(tid)] = new
+        else:
+            for k in ks:
+                self._cams[old.cams[k]].tracks.remove(tid)
+            counts.dropped += len(ks)
+
+    def tied_pairs(self) -> dict[tuple[int, int], int]:
+        """Every pair of aligned images that shares tracks: (stamp_a, stamp_b), a earlier ->
+        the number of tracks both observe with active observations."""
+        out: dict[tuple[int, int], int] = {}
+        for t in self._tracks.values():
+            if t.point is None:
+                continue
+            cams = sorted({c for c in t.active_cams() if self._cams[c].aligned})
+            for k, a in enumerate(cams):
+                for b in cams[k + 1:]:
+                    key = (self._cams[a].stamp_ns, self._cams[b].stamp_ns)
+                    out[key] = out.get(key, 0) + 1
+        return out
+
+    def split_pairs(self, pairs: Iterable[tuple[int, int]]) -> DetachCounts:
+        """Split the tracks that tie these image pairs (stamps) together: each such track
+        falls into groups without a listed pair inside (:func:`_conflict_free_groups`; the
+        largest keeps the id, a group of one observation is dropped). Both sides are
+        triangulated again at the current poses, the aligned flags follow; poses are not
+        touched. Used on pairs the block ties far from where the GNSS puts them relative to
+        each other (core.densify)."""
+        cut: dict[int, set[int]] = {}
+        for sa, sb in pairs:
+            if sa in self._index and sb in self._index:
+                a, b = self._index[sa], self._index[sb]
+                cut.setdefault(a, set()).add(b)
+                cut.setdefault(b, set()).add(a)
+        counts = DetachCounts()
+        if not cut:
+            return counts
+        touched: list[int] = []
+        for tid in sorted({tid for ci in cut for tid in self._cams[ci].tracks}):
+            t = self._tracks[tid]
+            cams = list(t.cams)
+            groups = _conflict_free_groups(cams, cut)
+            if len(groups) < 2:
+                continue
+            counts.split += 1
+            groups.sort(key=len, reverse=True)
+            touched.append(tid)
+            self._tracks[tid] = t.subset(groups[0])
+            for ks in groups[1:]:
+                self._split_off(tid, t, ks, touched, counts)
+        if touched:
+            self.release_pixel_index()
+            self._triangulate(touched, SmootherUpdate())
+            self._update_aligned(range(len(self._cams)))
         return counts
 
     def refine(self, *, gnss_increments: bool | None = None) -> SmootherUpdate:

@@ -362,6 +362,10 @@ class MatcherNode(Node):
                     self.get_logger().info(
                         f'final refinement: {ds.detached_after_runs} runs of images off the GNSS '
                         f'against their neighbours cut loose ({ds.detached_after_images} images)')
+                if ds is not None and ds.split_tracks:
+                    self.get_logger().info(
+                        f'final refinement: {ds.split_tracks} tracks of {ds.split_pairs} image '
+                        f'pairs tied against the GNSS split (> {ds.split_limit_m:.2f} m)')
                 now = self.get_clock().now().nanoseconds
                 outputs = self._encoder.encode_survey(survey, stamp_ns=now)
                 for out in outputs:

@@ -14,16 +14,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pv_thermal_matcher.core.config import DensifyConfig, SmootherConfig, replace
+from pv_thermal_matcher.core.config import DensifyConfig, FrontendConfig, SmootherConfig, replace
 from pv_thermal_matcher.core.densify import (
     DensifyStats,
     _Matched,
     _unconfirmed_turns,
+    densify,
     detach_after_pass,
     detached_runs,
+    disagreeing_pairs,
+    split_disagreeing,
     unaligned_predictions,
 )
 from pv_thermal_matcher.core.errors import ConfigError
+from pv_thermal_matcher.core.frontend import Frontend
 from pv_thermal_matcher.core.geometry import CameraPose, rotation_angle_deg
 from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
 from pv_thermal_matcher.core.smoother import Smoother
@@ -279,6 +283,107 @@ def test_without_the_images_again_runs_can_still_be_cut_for_good(shifted_run_sur
         assert all(c.aligned for c in final.cameras)
 
 
+PER_STRIP = 60
+STRETCH = range(82, 94)  # strip 1 (images 60-119, flown back), beside strip 0's 26-37
+
+
+@pytest.fixture(scope='module')
+def long_strips_survey():
+    # 45 s strips: the images beside each other in the middle are 20-40 s apart.
+    return make_survey(strips=2, per_strip=PER_STRIP, turn_images=0, outlier_fraction=0.0,
+                       seed=5)
+
+
+def _rowed_strips_block(survey, shift_px: float, *, refined: bool = True) -> Smoother:
+    """Synthetic tie points from known geometry, refined (unless ``refined`` is false);
+    where strip 1's stretch ``STRETCH`` sees a track that strip 0 sees too, strip 0's
+    observations of it are ``shift_px`` off along the strips (84 px: 3 m at 40 m), as when
+    the first pass tied the two strips there a row off: every tie within a strip right, the
+    stretch's ties with the other strip wrong."""
+    stretch = {survey.images[i].stamp_ns for i in STRETCH}
+    strip0 = {im.stamp_ns for im in survey.images[:PER_STRIP]}
+    crossed = {o.track_id for im in survey.images for o in im.observations
+               if o.stamp_ns in stretch}
+    sm = Smoother(SmootherConfig(pixel_sigma_px=0.5, refine_relative_attitude_sigma_deg=1.5))
+    for im in survey.images:
+        sm.add_image(im.stamp_ns, im.prior, survey.intrinsics,
+                     [dataclasses.replace(o, v_px=o.v_px + shift_px)
+                      if o.stamp_ns in strip0 and o.track_id in crossed else o
+                      for o in im.observations])
+    if refined:
+        sm.refine(gnss_increments=False)
+    return sm
+
+
+def _stretch_errors_m(smoother, survey):
+    """East/north error of each stretch image's position relative to its strip-0 partner
+    (image 2 PER_STRIP - 1 - i flies beside image i)."""
+    return np.array([_relative_errors_m(smoother, survey, [i], [2 * PER_STRIP - 1 - i])[0]
+                     for i in STRETCH])
+
+
+def test_strips_tied_a_row_off_are_split_apart_and_follow_the_gnss_again(long_strips_survey):
+    survey = long_strips_survey
+    order = {im.stamp_ns: i for i, im in enumerate(survey.images)}
+    clean = _rowed_strips_block(survey, 0.0)
+    assert disagreeing_pairs(clean, DensifyConfig())[0] == []  # a right block: nothing
+    sm = _rowed_strips_block(survey, 84.0)
+    before = _stretch_errors_m(sm, survey)
+    assert np.median(before) > 1.0, before  # pulled off by the wrong ties
+    pairs, limit = disagreeing_pairs(sm, DensifyConfig())
+    found = [tuple(sorted((order[a], order[b]))) for a, b in pairs]
+    assert limit >= DensifyConfig().split_pair_min_m
+    # Pairs across the strips only (the pairs within one are closer in time than 20 s).
+    assert found and all(a < PER_STRIP <= b for a, b in found), found
+    stats = DensifyStats()
+    assert split_disagreeing(sm, DensifyConfig(), stats)
+    assert stats.split_pairs == len(pairs) and stats.split_tracks > 50
+    sm.refine(gnss_increments=False)
+    for _ in range(2):  # the pipeline's rounds: each split refined, until one splits nothing
+        if split_disagreeing(sm, DensifyConfig(), stats):
+            sm.refine(gnss_increments=False)
+    after = _stretch_errors_m(sm, survey)
+    assert np.median(after) < 0.3 and after.max() < 0.5, (before, after)
+    assert all(c.aligned for c in sm.camera_estimates())  # each strip keeps its own ties
+    assert not split_disagreeing(sm, DensifyConfig(split_pairs=False), stats)
+
+
+def test_the_live_finish_splits_strips_tied_a_row_off(long_strips_survey):
+    # No second pass (the live node): the split runs after the first refinement and in the
+    # cut's rounds, then the last refinement with the GNSS increments.
+    survey = long_strips_survey
+    pipe = Pipeline(PipelineConfig())
+    pipe.smoother = _rowed_strips_block(survey, 84.0, refined=False)
+    final = pipe.finish()
+    stats = pipe.densify_stats
+    assert stats.split_pairs > 0 and stats.split_tracks > 50, stats
+    after = _stretch_errors_m(pipe.smoother, survey)
+    assert np.median(after) < 0.3, after  # 1.6 m before (the test above)
+    assert all(c.aligned for c in final.cameras)
+
+
+def test_the_pass_is_gated_on_the_block_the_first_pass_left(long_strips_survey):
+    # The pipeline hands the deviation of the block before its split: a block that had to be
+    # pulled back onto the GNSS is not trusted to predict pairs.
+    sm, frontend = _rowed_strips_block(long_strips_survey, 0.0), Frontend(FrontendConfig())
+    kwargs = dict(turns={}, overlap_min=0.5, ground_height_m=0.0)
+    gated = densify(sm, frontend, [], DensifyConfig(), deviation_m=0.9, **kwargs)
+    assert gated.skipped.startswith('the refined block strays 0.90 m'), gated.skipped
+    assert gated.candidate_pairs == 0
+    now = densify(sm, frontend, [], DensifyConfig(), **kwargs)  # the block's own: 0.1-0.2 m
+    assert now.skipped == ''  # (every pair is tied already: nothing planned)
+
+
+def test_split_pairs_groups_each_track_without_a_split_pair_inside():
+    from pv_thermal_matcher.core.smoother import _conflict_free_groups as groups
+    # Cameras 0, 1 (one strip) and 5, 6 (the other); 0-5, 0-6, 1-5, 1-6 split.
+    cut = {0: {5, 6}, 1: {5, 6}, 5: {0, 1}, 6: {0, 1}}
+    assert sorted(groups([0, 1, 5, 6], cut)) == [[0, 1], [2, 3]]
+    # Camera 3 is tied to both sides: it stays with the first group, the other side leaves.
+    assert groups([0, 3, 5], {0: {5}, 5: {0}}) == [[1, 2], [0]]
+    assert groups([0, 5], {}) == [[0, 1]]
+
+
 def test_an_unaligned_image_is_predicted_from_its_priors_and_the_block_around_it():
     # One image of the synthetic survey has no tie points: it keeps its prior, whose GNSS
     # carries the survey's common offset (metres), and is not aligned. Its predicted pose
@@ -334,7 +439,10 @@ def test_a_predicted_turn_image_needs_two_pairs_that_put_it_in_one_place():
                                               ('detach_step_min_m', -1.0),
                                               ('detach_runs', 'yes'), ('match_unaligned', 1),
                                               ('detach_after_pass_rounds', -1),
-                                              ('detach_rounds_without_pass', 101)])
+                                              ('detach_rounds_without_pass', 101),
+                                              ('split_pair_min_m', 0.0),
+                                              ('split_pair_factor', -1.0),
+                                              ('split_pairs', 'no')])
 def test_detach_settings_out_of_range_name_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         DensifyConfig(**{field: value})
