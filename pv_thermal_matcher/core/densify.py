@@ -230,6 +230,22 @@ def split_disagreeing(smoother: Smoother, config: DensifyConfig, stats: DensifyS
     return counts.split > 0
 
 
+def deviation_after_cut(smoother: Smoother, config: DensifyConfig) -> float:
+    """The block's deviation from the GNSS track (``Smoother.gnss_deviation_rms_m``) as it
+    will be once the detached runs are moved back onto the GNSS (:func:`detached_runs`): what
+    the pass's gate judges. Computed before anything else changes the block."""
+    moved = {s: p.position_enu_m for run in (detached_runs(smoother, config)
+                                              if config.detach_runs else [])
+             for s, p in run.items()}
+    d = np.array([moved.get(c.stamp_ns, c.pose.position_enu_m)
+                  - smoother.prior(c.stamp_ns).pose.position_enu_m
+                  for c in smoother.camera_estimates() if c.aligned]).reshape(-1, 3)
+    if not len(d):
+        return 0.0
+    d -= np.median(d, axis=0)
+    return float(np.sqrt((d ** 2).mean(axis=0)).max())
+
+
 def _block_offsets(smoother: Smoother) -> tuple[list, np.ndarray]:
     """The aligned camera estimates in flight order and the block's offset from the GNSS at
     each (estimate minus prior position, (N, 3) ENU m)."""
@@ -367,9 +383,10 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
         stats.unaligned_predicted = len(lost)
         stats.detached_tracks_split, stats.detached_dropped = counts.split, counts.dropped
         moved.update(lost)
-    # The block the first pass left (before the split of pairs tied against the GNSS, when
-    # the caller made one): a block that had to be pulled back onto the GNSS predicted pairs
-    # a row off (3758-image survey, gated on the split block: pair precision 99.1 -> 86.0 %).
+    # The block the first pass left, its runs cut (before the split of pairs tied against the
+    # GNSS, when the caller made one: :func:`deviation_after_cut`): a block that had to be
+    # pulled back onto the GNSS predicted pairs a row off (3758-image survey, gated on the
+    # split block: pair precision 99.1 -> 86.0 %).
     deviation = smoother.gnss_deviation_rms_m() if deviation_m is None else deviation_m
     if deviation > config.block_gnss_deviation_max_m:
         stats.skipped = (f'the refined block strays {deviation:.2f} m from the GNSS track '

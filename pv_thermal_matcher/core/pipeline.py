@@ -24,7 +24,13 @@ from .config import (
     replace,
 )
 from .criteria import triangulate
-from .densify import DensifyStats, densify, detach_after_pass, split_disagreeing
+from .densify import (
+    DensifyStats,
+    densify,
+    detach_after_pass,
+    deviation_after_cut,
+    split_disagreeing,
+)
 from .errors import ConfigError, InputError, PvThermalError
 from .frontend import Frontend
 from .neighbours import yaw_difference_deg
@@ -349,7 +355,8 @@ class Pipeline:
             up = self.smoother.refine(gnss_increments=False if searched else None)
             release_freed_memory()  # the LM's freed GBs, before the exports allocate
             stats = DensifyStats()
-            first_deviation_m = self.smoother.gnss_deviation_rms_m()  # the pass's gate
+            first_deviation_m = deviation_after_cut(self.smoother, cfg.densify) \
+                if second_pass else 0.0  # the pass's gate: the block before the split
             if searched and split_disagreeing(self.smoother, cfg.densify, stats):
                 # Strips tied a row off bend towards each other: refined apart first, so the
                 # run detector and the pass's gate see the block the GNSS holds.

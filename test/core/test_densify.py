@@ -22,6 +22,7 @@ from pv_thermal_matcher.core.densify import (
     densify,
     detach_after_pass,
     detached_runs,
+    deviation_after_cut,
     disagreeing_pairs,
     split_disagreeing,
     unaligned_predictions,
@@ -213,6 +214,15 @@ def test_a_run_aligned_one_module_off_is_found_cut_loose_and_put_back_on_the_gns
     after = _relative_errors_m(sm, survey, run, (7, 13))
     assert np.median(after) < 0.3 and np.median(after) < 0.5 * np.median(before), (before, after)
     assert all(c.aligned for c in sm.camera_estimates())
+
+
+def test_the_gate_judges_the_block_as_the_cut_of_its_runs_leaves_it(shifted_run_survey):
+    sm = _shifted_run_block(shifted_run_survey, 28.0)
+    before, predicted = sm.gnss_deviation_rms_m(), deviation_after_cut(sm, DensifyConfig())
+    assert predicted != pytest.approx(before)  # the run moved onto the GNSS counts
+    assert deviation_after_cut(sm, DensifyConfig(detach_runs=False)) == pytest.approx(before)
+    sm.detach(detached_runs(sm, DensifyConfig())[0])
+    assert sm.gnss_deviation_rms_m() == pytest.approx(predicted)
 
 
 def test_a_run_at_the_end_of_the_flight_needs_a_break_on_its_inner_side_only(
