@@ -203,12 +203,12 @@ def disagreeing_pairs(smoother: Smoother, config: DensifyConfig
     detector's: where a run broke off its strip, the right ties across the break disagree too.
     Returns the pairs (stamps) and the limit."""
     gap_ns = config.split_pair_gap_s * 1e9
-    tied = [p for p in smoother.tied_pairs() if p[1] - p[0] > gap_ns]
+    tied = sorted(p for p in smoother.tied_pairs() if p[1] - p[0] > gap_ns)
     if not tied:
         return [], config.split_pair_min_m
-    est = {c.stamp_ns: c.pose.position_enu_m for c in smoother.camera_estimates() if c.aligned}
     # Block minus GNSS per image; a pair's disagreement is the difference of its two.
-    off = {s: p - smoother.prior(s).pose.position_enu_m for s, p in est.items()}
+    cams, offset = _block_offsets(smoother)
+    off = {c.stamp_ns: o for c, o in zip(cams, offset)}
     disagreement = np.linalg.norm(np.array([off[b] - off[a] for a, b in tied])[:, :2], axis=1)
     limit = max(config.split_pair_min_m, config.split_pair_factor * float(np.median(disagreement)))
     return [tied[k] for k in np.nonzero(disagreement > limit)[0]], limit
@@ -234,16 +234,9 @@ def deviation_after_cut(smoother: Smoother, config: DensifyConfig) -> float:
     """The block's deviation from the GNSS track (``Smoother.gnss_deviation_rms_m``) as it
     will be once the detached runs are moved back onto the GNSS (:func:`detached_runs`): what
     the pass's gate judges. Computed before anything else changes the block."""
-    moved = {s: p.position_enu_m for run in (detached_runs(smoother, config)
-                                              if config.detach_runs else [])
-             for s, p in run.items()}
-    d = np.array([moved.get(c.stamp_ns, c.pose.position_enu_m)
-                  - smoother.prior(c.stamp_ns).pose.position_enu_m
-                  for c in smoother.camera_estimates() if c.aligned]).reshape(-1, 3)
-    if not len(d):
-        return 0.0
-    d -= np.median(d, axis=0)
-    return float(np.sqrt((d ** 2).mean(axis=0)).max())
+    runs = detached_runs(smoother, config) if config.detach_runs else []
+    return smoother.gnss_deviation_rms_m(
+        {s: p.position_enu_m for run in runs for s, p in run.items()})
 
 
 def _block_offsets(smoother: Smoother) -> tuple[list, np.ndarray]:

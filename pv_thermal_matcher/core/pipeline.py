@@ -359,7 +359,7 @@ class Pipeline:
                 if second_pass else 0.0  # the pass's gate: the block before the split
             if searched and split_disagreeing(self.smoother, cfg.densify, stats):
                 # Strips tied a row off bend towards each other: refined apart first, so the
-                # run detector and the pass's gate see the block the GNSS holds.
+                # run detector sees the block the GNSS holds (the gate judged it before).
                 up = self.smoother.refine(gnss_increments=False)
                 release_freed_memory()
             if second_pass:

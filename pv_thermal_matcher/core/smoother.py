@@ -39,6 +39,7 @@ optical axes (x right, y down, z forward).
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 import time
@@ -866,18 +867,16 @@ class Smoother:
                 self._cams[old.cams[k]].tracks.remove(tid)
             counts.dropped += len(ks)
 
-    def tied_pairs(self) -> dict[tuple[int, int], int]:
-        """Every pair of aligned images that shares tracks: (stamp_a, stamp_b), a earlier ->
-        the number of tracks both observe with active observations."""
-        out: dict[tuple[int, int], int] = {}
+    def tied_pairs(self) -> set[tuple[int, int]]:
+        """Every pair of aligned images that shares a triangulated track through active
+        observations: (stamp_a, stamp_b), a earlier."""
+        out: set[tuple[int, int]] = set()
         for t in self._tracks.values():
             if t.point is None:
                 continue
-            cams = sorted({c for c in t.active_cams() if self._cams[c].aligned})
-            for k, a in enumerate(cams):
-                for b in cams[k + 1:]:
-                    key = (self._cams[a].stamp_ns, self._cams[b].stamp_ns)
-                    out[key] = out.get(key, 0) + 1
+            stamps = sorted({self._cams[c].stamp_ns for c in t.active_cams()
+                             if self._cams[c].aligned})
+            out.update(itertools.combinations(stamps, 2))
         return out
 
     def split_pairs(self, pairs: Iterable[tuple[int, int]]) -> DetachCounts:
@@ -954,11 +953,13 @@ class Smoother:
         up.time_ms = (time.perf_counter() - t0) * 1e3
         return up
 
-    def gnss_deviation_rms_m(self) -> float:
+    def gnss_deviation_rms_m(self, moved_m: Mapping[int, np.ndarray] | None = None) -> float:
         """Largest per-axis RMS of (estimate - GNSS) over the aligned images after removing the
         median offset (the offset is invisible to tie points; the rest should be the GNSS's
-        wander and noise). 0 without aligned images."""
-        d = np.array([c.pose.translation() - c.prior.pose.position_enu_m
+        wander and noise). 0 without aligned images. ``moved_m``: positions (ENU m) to count
+        instead of the estimates of these images (stamps)."""
+        moved_m = moved_m or {}
+        d = np.array([moved_m.get(c.stamp_ns, c.pose.translation()) - c.prior.pose.position_enu_m
                       for c in self._cams if c.aligned]).reshape(-1, 3)
         if not len(d):
             return 0.0
