@@ -47,6 +47,10 @@ matcher_node:
     frontend.points.scale: 1.0
     # frontend.points.max_size_px (float; see PipelineConfig)
     frontend.points.max_size_px: 0.0
+    # frontend.points.min_features_per_megapixel (float; see PipelineConfig)
+    frontend.points.min_features_per_megapixel: 0.0
+    # frontend.points.contrast_threshold_min (float; see PipelineConfig)
+    frontend.points.contrast_threshold_min: 0.005
     # images kept for matching at least; older ones may be forgotten
     frontend.neighbours.window_images: 120
     # earlier strips whose images stay in the window
@@ -261,6 +265,8 @@ matcher_node:
     densify.split_pair_factor: 3.0
     # densify.match_unaligned (bool; see PipelineConfig)
     densify.match_unaligned: true
+    # densify.unaligned_points_per_megapixel (float; see PipelineConfig)
+    densify.unaligned_points_per_megapixel: 500.0
     # a pair sharing more tracks than this was matched already
     densify.shared_tracks_max: 5
     # new pairs of one image at most, best overlap first

@@ -202,9 +202,21 @@ class PointConfig:
     # Large SIFT blobs localise poorly on soft thermal texture; above this size (diameter, px
     # of the full image) keypoints are dropped. 0 keeps all.
     max_size_px: float = 0.0
+    # Feature-poor images (background only, faint ground: no panels to give lines): while the
+    # line segments plus the keypoints passing ``contrast_threshold`` are fewer than this per
+    # megapixel of the image (500: 164 in a 640 x 512 frame), the strongest weaker keypoints
+    # down to ``contrast_threshold_min`` make up the count (ORB-SLAM's FAST fallback, for SIFT's
+    # contrast). 0 (default): off in the first pass, where on both 1000-image surveys it
+    # aligned the faint images but its weak points made other pairs fail or match a module
+    # off (README, Limits); the second pass uses it for the images left unaligned
+    # (DensifyConfig.unaligned_points_per_megapixel).
+    min_features_per_megapixel: float = 0.0
+    contrast_threshold_min: float = 0.005
 
     def __post_init__(self) -> None:
         check_range(self, 'max_points', 0, 100000)
+        check_range(self, 'min_features_per_megapixel', 0.0, 1e6)
+        check_range(self, 'contrast_threshold_min', 0.0, 1.0)
         check_range(self, 'max_size_px', 0.0, 1000.0)
         check_range(self, 'contrast_threshold', 0.0, 1.0)
         check_range(self, 'edge_threshold', 1.0)
@@ -687,6 +699,11 @@ class DensifyConfig:
     # pairs are planned like any other (dense 1000-image survey: images 0 and 999, low
     # texture, no pair matched in the first pass).
     match_unaligned: bool = True
+    # ... and those images and the images of their pairs are described with at least this
+    # many SIFT points per megapixel, whatever their lines (PointConfig.
+    # min_features_per_megapixel: the strongest weaker points make up the count): the
+    # unaligned ones are mostly background over faint ground with 47-75 points. 0: off.
+    unaligned_points_per_megapixel: float = 500.0
     # Pairs: overlap >= delta_3 (footprints from the refined poses at each image's tie height),
     # as in the first pass, and not matched there.
     shared_tracks_max: int = 5  # a pair sharing more tracks than this was matched already
@@ -730,6 +747,7 @@ class DensifyConfig:
         check_bool(self, 'enabled')
         check_range(self, 'block_gnss_deviation_max_m', 0.0, 1000.0, low_open=True)
         check_bool(self, 'detach_runs', 'match_unaligned', 'split_pairs')
+        check_range(self, 'unaligned_points_per_megapixel', 0.0, 1e6)
         check_range(self, 'detach_window_images', 1, 10**6)
         check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'detach_step_min_m', 0.0, 1000.0, low_open=True)

@@ -45,12 +45,12 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
-from .config import DensifyConfig
+from .config import DensifyConfig, FrontendConfig
 from .frontend import Frontend
 from .geometry import CameraPose, footprint_overlap
 from .neighbours import predicted_footprint
@@ -352,6 +352,17 @@ def plan_pairs(smoother: Smoother, poses: Mapping[int, CameraPose],
     return chosen
 
 
+def pass_frontend_config(frontend: FrontendConfig, config: DensifyConfig) -> FrontendConfig:
+    """The first pass's front end predicting from refined poses: the matching sigmas and
+    search radii of ``config``."""
+    matching = replace(frontend.matching,
+                       relative_position_sigma_m=config.relative_position_sigma_m,
+                       relative_attitude_sigma_deg=config.relative_attitude_sigma_deg,
+                       search_radius_min_px=config.search_radius_min_px,
+                       search_radius_max_px=config.search_radius_max_px)
+    return replace(frontend, matching=matching)
+
+
 def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
             config: DensifyConfig, *, turns: Mapping[int, bool], overlap_min: float,
             ground_height_m: float, clock: Callable[[], float] = time.perf_counter,
@@ -396,7 +407,12 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     for a, b, _ in pairs:
         partners.setdefault(b, []).append(a)
         last_use[a] = max(last_use.get(a, 0), b)
+    # The unaligned images (mostly background over faint ground) and the images they pair
+    # with are described with made-up points as well; those pairs match on them.
+    poor = set(lost) if config.unaligned_points_per_megapixel > 0 else set()
+    poor_partners = {s for a, b, _ in pairs if a in poor or b in poor for s in (a, b)}
     stored: dict = {}
+    stored_poor: dict = {}
     matched: list[_Matched] = []
     for frame in frames:
         if not pairs:
@@ -404,31 +420,41 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
         stamp = int(frame.stamp_ns)
         if stamp not in partners and stamp not in last_use:
             continue
+        turn = bool(turns.get(stamp, False))
         try:
-            new = frontend.describe(frame, turn=bool(turns.get(stamp, False)))
+            new = None if stamp in poor else frontend.describe(frame, turn=turn)
+            new_poor = None if stamp not in poor_partners else frontend.describe(
+                frame, turn=turn, min_points_per_megapixel=config.unaligned_points_per_megapixel)
             stats.images_described += 1
         except Exception:  # a bad image is a counted skip, never a stop
             stats.errors += 1
             continue
         for a in partners.get(stamp, ()):
-            old = stored.get(a)
+            poor_pair = a in poor or stamp in poor
+            old = (stored_poor if poor_pair else stored).get(a)
             if old is None:
                 continue
             try:
-                m = _match(smoother, frontend, old, new, poses, surfaces, config)
+                m = _match(smoother, frontend, old, new_poor if poor_pair else new, poses,
+                           surfaces, config)
             except Exception:  # a degenerate pair is a counted skip
                 stats.errors += 1
                 continue
             if m is not None:
                 matched.append(m)
         if last_use.get(stamp, 0) > stamp:
-            stored[stamp] = new
+            if new is not None:
+                stored[stamp] = new
+            if new_poor is not None:
+                stored_poor[stamp] = new_poor
         else:
             smoother.release_pixel_index(stamp)  # rebuilt when its pairs are linked
-        for a in [s for s in stored if last_use[s] <= stamp]:
-            del stored[a]
+        for a in [s for s in {*stored, *stored_poor} if last_use[s] <= stamp]:
+            stored.pop(a, None)
+            stored_poor.pop(a, None)
             smoother.release_pixel_index(a)
     stored.clear()
+    stored_poor.clear()
     stats.matched_pairs = len(matched)
     lost_turns = {s for s in lost if turns.get(s, False)}
     unconfirmed = _unconfirmed_turns(matched, lost_turns, config)

@@ -184,12 +184,16 @@ class Frontend:
         for stamp in list(self._window):
             self.forget(stamp)
 
-    def describe(self, frame: Frame, *, turn: bool = False) -> _Stored:
+    def describe(self, frame: Frame, *, turn: bool = False,
+                 min_points_per_megapixel: float = 0.0) -> _Stored:
         """An image's features as the window stores them, outside the window (the guided second
         pass, core.densify). ``turn``: it is a strip-end turn image (the slope criterion is
-        skipped for its pairs and its alignment must be unambiguous by the turn margin)."""
+        skipped for its pairs and its alignment must be unambiguous by the turn margin).
+        ``min_points_per_megapixel`` > 0: at least this many points, the strongest weaker SIFT
+        points making up the count whatever the lines (``PointConfig.contrast_threshold_min``).
+        """
         stats = FrameStats(stamp_ns=int(frame.stamp_ns))
-        gray, points, lines = self._extract(frame, stats)
+        gray, points, lines = self._extract(frame, stats, min_points_per_megapixel)
         small = align_image(gray, self._config.matching.align_scale)
         return _Stored(int(frame.stamp_ns), frame.intrinsics, frame.prior, small, points, lines,
                        -1, turn)
@@ -230,15 +234,20 @@ class Frontend:
 
     # ------------------------------------------------------------------------------------------
 
-    def _extract(self, frame: Frame, stats: FrameStats) -> tuple[np.ndarray, PointFeatures,
-                                                                 LineFeatures]:
+    def _extract(self, frame: Frame, stats: FrameStats, min_points_per_megapixel: float = 0.0
+                 ) -> tuple[np.ndarray, PointFeatures, LineFeatures]:
         cfg = self._config
+        points_cfg, counted_lines = cfg.points, None
+        if min_points_per_megapixel > 0:
+            points_cfg = dataclasses.replace(
+                cfg.points, min_features_per_megapixel=min_points_per_megapixel)
+            counted_lines = 0
         t0 = self._clock()
         gray = feature_image(frame.image, frame.encoding, cfg.blocks)
         if cfg.mode == 'sift_baseline':
             stats.time_blocks_ms = self._ms(t0)
             t0 = self._clock()
-            points = detect_points(gray, None, cfg.points)
+            points = detect_points(gray, None, points_cfg)
             stats.time_points_ms = self._ms(t0)
             stats.points_detected = len(points)
             return gray, points, LineFeatures.empty()
@@ -253,7 +262,8 @@ class Frontend:
         if blocks.pv_blocks and len(lines) < cfg.blocks.lineless_lines_per_pv_block * \
                 blocks.pv_blocks:
             point_mask = None  # no panels in view, whatever the palette says: points everywhere
-        points = detect_points(gray, point_mask, cfg.points)
+        points = detect_points(gray, point_mask, points_cfg,
+                               lines=len(lines) if counted_lines is None else counted_lines)
         stats.time_points_ms = self._ms(t0)
         stats.lines_detected, stats.points_detected = len(lines), len(points)
         return gray, points, lines

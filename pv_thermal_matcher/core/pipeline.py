@@ -21,7 +21,6 @@ from .config import (
     SmootherConfig,
     check_numbers,
     check_range,
-    replace,
 )
 from .criteria import triangulate
 from .densify import (
@@ -29,6 +28,7 @@ from .densify import (
     densify,
     detach_after_pass,
     deviation_after_cut,
+    pass_frontend_config,
     split_disagreeing,
 )
 from .errors import ConfigError, InputError, PvThermalError
@@ -401,11 +401,7 @@ class Pipeline:
                  deviation_m: float) -> DensifyStats:
         """The second pass with a front end that predicts from the refined poses."""
         dc, fc = self.config.densify, self.config.frontend
-        matching = replace(fc.matching, relative_position_sigma_m=dc.relative_position_sigma_m,
-                           relative_attitude_sigma_deg=dc.relative_attitude_sigma_deg,
-                           search_radius_min_px=dc.search_radius_min_px,
-                           search_radius_max_px=dc.search_radius_max_px)
-        frontend = Frontend(replace(fc, matching=matching))
+        frontend = Frontend(pass_frontend_config(fc, dc))
         turns = {s: st.strip_end_turn for s, st in self._stats.items()}
         ground = self._ground_height_m if self._ground_height_m is not None else 0.0
         return densify(self.smoother, frontend, frames, dc, turns=turns,

@@ -30,20 +30,46 @@ class PointFeatures:
 
 
 _SIFT: dict[tuple, cv2.SIFT] = {}
+_OCTAVE_LAYERS = 3  # OpenCV's default; its contrast test is response * layers >= threshold
 
 
-def _sift(config: PointConfig) -> cv2.SIFT:
-    key = (config.max_points, config.contrast_threshold, config.edge_threshold)
+def _sift(max_points: int, contrast_threshold: float, edge_threshold: float) -> cv2.SIFT:
+    key = (max_points, contrast_threshold, edge_threshold)
     if key not in _SIFT:
-        _SIFT[key] = cv2.SIFT_create(nfeatures=config.max_points,
-                                     contrastThreshold=config.contrast_threshold,
-                                     edgeThreshold=config.edge_threshold)
+        _SIFT[key] = cv2.SIFT_create(nfeatures=max_points, nOctaveLayers=_OCTAVE_LAYERS,
+                                     contrastThreshold=contrast_threshold,
+                                     edgeThreshold=edge_threshold)
     return _SIFT[key]
 
 
+def _detect(crop: np.ndarray, mask: np.ndarray | None, config: PointConfig,
+            wanted: float) -> tuple[list[cv2.KeyPoint], np.ndarray | None]:
+    """Keypoints and descriptors at ``contrast_threshold``, made up to ``wanted`` points.
+
+    Without the fallback this is OpenCV's own detection. With it, one detection at the floor
+    threshold: every keypoint that passes ``contrast_threshold`` (exactly the nominal set: the
+    test is on the response) and, while they fall short, the strongest of the weaker ones.
+    """
+    floor = min(config.contrast_threshold_min, config.contrast_threshold)
+    if wanted < 1 or floor >= config.contrast_threshold:
+        return _sift(config.max_points, config.contrast_threshold,
+                     config.edge_threshold).detectAndCompute(crop, mask)
+    keypoints, desc = _sift(0, floor, config.edge_threshold).detectAndCompute(crop, mask)
+    if desc is None or len(keypoints) == 0:
+        return keypoints, desc
+    response = np.array([k.response for k in keypoints])
+    order = np.argsort(-response, kind='stable')
+    strong = int((response * _OCTAVE_LAYERS >= config.contrast_threshold).sum())
+    keep = np.sort(order[:min(max(strong, round(wanted)), config.max_points or len(order))])
+    return [keypoints[i] for i in keep], desc[keep]
+
+
 def detect_points(gray: np.ndarray, mask: np.ndarray | None = None,
-                  config: PointConfig = PointConfig()) -> PointFeatures:
+                  config: PointConfig = PointConfig(), *, lines: int = 0) -> PointFeatures:
     """SIFT keypoints and descriptors of ``gray`` (H, W) uint8 inside ``mask`` (H, W) uint8.
+
+    ``lines``: the image's line segments, which count towards
+    ``config.min_features_per_megapixel`` (weaker keypoints make up what they leave short).
 
     With ``config.scale`` != 1 SIFT runs on the resized image and keypoints are scaled back.
     Only the mask's bounding box is processed, so a mostly-PV image costs little.
@@ -67,7 +93,8 @@ def detect_points(gray: np.ndarray, mask: np.ndarray | None = None,
             sub_mask = cv2.resize(sub_mask, size, interpolation=cv2.INTER_NEAREST)
     if min(crop.shape) < 16:
         return PointFeatures.empty()
-    keypoints, desc = _sift(config).detectAndCompute(crop, sub_mask)
+    wanted = config.min_features_per_megapixel * gray.size * 1e-6 - lines
+    keypoints, desc = _detect(crop, sub_mask, config, wanted)
     if desc is None or len(keypoints) == 0:
         return PointFeatures.empty()
     uv = np.array([k.pt for k in keypoints], dtype=np.float64)

@@ -24,6 +24,7 @@ from pv_thermal_matcher.core.densify import (
     detached_runs,
     deviation_after_cut,
     disagreeing_pairs,
+    pass_frontend_config,
     split_disagreeing,
     unaligned_predictions,
 )
@@ -33,8 +34,9 @@ from pv_thermal_matcher.core.geometry import CameraPose, rotation_angle_deg
 from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
 from pv_thermal_matcher.core.smoother import Smoother
 from pv_thermal_matcher.io.exports import tie_rows
-from pv_thermal_matcher.sim.evaluate import camera_errors, tie_point_metrics
+from pv_thermal_matcher.sim.evaluate import camera_errors, pair_correctness, tie_point_metrics
 from pv_thermal_matcher.sim.flight import FlightConfig
+from pv_thermal_matcher.sim.scene import scene_preset
 from pv_thermal_matcher.sim.survey import SurveyConfig, simulate
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / 'bench'))
@@ -456,3 +458,38 @@ def test_a_predicted_turn_image_needs_two_pairs_that_put_it_in_one_place():
 def test_detach_settings_out_of_range_name_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         DensifyConfig(**{field: value})
+
+
+def test_faint_background_images_are_tied_on_made_up_points():
+    # A strip leaving the station over vegetation (every block but the station's): faint
+    # ground, 26-134 SIFT points passing the threshold, 22-55 segments on the trees. The pass
+    # predicts a pair from the refined poses (here the truth) and describes the unaligned
+    # images and their partners with made-up points (unaligned_points_per_megapixel).
+    veg = simulate(SurveyConfig(seed=0, scene=scene_preset('dense', block_weights=(0, 0, 1, 0)),
+                                flight=FlightConfig(strips=2, images_per_strip=26,
+                                                    turn_images=1)))
+    frames = [f.as_frame() for f in itertools.islice(veg.frames(), 20, 31)]
+    config = DensifyConfig()
+    frontend = Frontend(pass_frontend_config(FrontendConfig(), config))
+    totals = {}
+    for upm in (0.0, config.unaligned_points_per_megapixel):
+        described = [frontend.describe(f, min_points_per_megapixel=upm) for f in frames]
+        right = wrong = 0
+        for (fa, da), (fb, db) in itertools.pairwise(zip(frames, described, strict=True)):
+            ties, _ = frontend.match_stored(
+                da, db, veg.truth.poses[fa.stamp_ns], veg.truth.poses[fb.stamp_ns],
+                ground_height_m=0.0, surface_m=0.0)
+            n = len(ties.keys_a)
+            if n:
+                ok, _ = pair_correctness(veg.truth, np.full(n, fa.stamp_ns), ties.uv_a,
+                                         np.full(n, fb.stamp_ns), ties.uv_b)
+                right, wrong = right + int(ok.sum()), wrong + int((~ok).sum())
+        totals[upm] = right, wrong
+        if upm > 0:  # every image has the floor's points at least
+            floor = round(upm * frames[0].image.shape[0] * frames[0].image.shape[1] * 1e-6)
+            assert min(len(d.points) for d in described) >= floor
+    (right0, wrong0), (right1, wrong1) = totals.values()
+    assert right1 >= 1.5 * right0, totals
+    # ... and no worse ones: fewer wrong ties, a higher share right.
+    assert wrong1 <= wrong0, totals
+    assert right1 / (right1 + wrong1) >= max(0.9, right0 / (right0 + wrong0)), totals

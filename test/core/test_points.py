@@ -43,3 +43,56 @@ def test_blank_image_empty_mask_and_zero_budget_give_no_points():
     assert len(detect_points(np.full((80, 80), 9, np.uint8))) == 0
     assert len(detect_points(gray, np.zeros_like(gray))) == 0
     assert len(detect_points(gray, config=PointConfig(max_points=0))) == 0
+
+
+_FLOOR = PointConfig(min_features_per_megapixel=500.0)
+
+
+def _faint(gray: np.ndarray, contrast: float = 0.08) -> np.ndarray:
+    return (128 + (gray.astype(np.float32) - 128) * contrast).astype(np.uint8)
+
+
+def test_rich_image_keeps_the_nominal_detection():
+    gray = textured(seed=3)
+    nominal = detect_points(gray, config=PointConfig(max_points=20000,
+                                                     min_features_per_megapixel=0))
+    # Detected at the floor threshold, selected by response: exactly OpenCV's own keypoints.
+    floor = detect_points(gray, config=PointConfig(max_points=20000,
+                                                   min_features_per_megapixel=500.0))
+    assert len(nominal) > 1000
+    np.testing.assert_array_equal(floor.uv_px, nominal.uv_px)
+    np.testing.assert_array_equal(floor.descriptors, nominal.descriptors)
+
+
+def test_feature_poor_image_is_made_up_with_weaker_keypoints():
+    gray = _faint(textured(seed=4))
+    nominal = detect_points(gray)
+    wanted = round(500.0 * gray.size * 1e-6)
+    made_up = detect_points(gray, config=_FLOOR)
+    assert len(nominal) < 100
+    assert len(made_up) == wanted
+    # The nominal keypoints are all kept.
+    d = np.linalg.norm(nominal.uv_px[:, None, :] - made_up.uv_px[None], axis=2).min(axis=1)
+    assert d.max() < 1e-9
+    # Line segments count towards the floor: with enough of them nothing changes.
+    assert len(detect_points(gray, config=_FLOOR, lines=wanted - 100)) == 100
+    np.testing.assert_array_equal(detect_points(gray, config=_FLOOR, lines=wanted).uv_px,
+                                  nominal.uv_px)
+    mask = np.zeros_like(gray)
+    mask[:, :320] = 255
+    half = detect_points(gray, mask, _FLOOR)
+    assert len(half) == wanted and (half.uv_px[:, 0] <= 320).all()
+    # Off when the floor is not below the nominal threshold.
+    same = detect_points(gray, config=PointConfig(min_features_per_megapixel=500.0,
+                                                  contrast_threshold_min=0.05))
+    np.testing.assert_array_equal(same.uv_px, nominal.uv_px)
+
+
+def test_weaker_keypoints_are_texture_not_noise():
+    gray = _faint(textured(seed=5))
+    shifted = cv2.warpAffine(gray, np.float32([[1, 0, -6], [0, 1, 5]]), gray.shape[::-1],
+                             borderMode=cv2.BORDER_REFLECT)
+    a, b = detect_points(gray, config=_FLOOR), detect_points(shifted, config=_FLOOR)
+    assert len(a) > 150 and len(b) > 150
+    d = np.linalg.norm((a.uv_px + [-6, 5])[:, None, :] - b.uv_px[None], axis=2).min(axis=1)
+    assert (d < 0.5).mean() > 0.7
