@@ -267,6 +267,8 @@ matcher_node:
     densify.match_unaligned: true
     # densify.unaligned_points_per_megapixel (float; see PipelineConfig)
     densify.unaligned_points_per_megapixel: 500.0
+    # densify.unaligned_when_gated (bool; see PipelineConfig)
+    densify.unaligned_when_gated: true
     # a pair sharing more tracks than this was matched already
     densify.shared_tracks_max: 5
     # new pairs of one image at most, best overlap first

@@ -704,6 +704,9 @@ class DensifyConfig:
     # min_features_per_megapixel: the strongest weaker points make up the count): the
     # unaligned ones are mostly background over faint ground with 47-75 points. 0: off.
     unaligned_points_per_megapixel: float = 500.0
+    # ... and their pairs are tried even when the block strays too far from the GNSS for the
+    # rest of the pass (block_gnss_deviation_max_m): a single image has no block to bend.
+    unaligned_when_gated: bool = True
     # Pairs: overlap >= delta_3 (footprints from the refined poses at each image's tie height),
     # as in the first pass, and not matched there.
     shared_tracks_max: int = 5  # a pair sharing more tracks than this was matched already
@@ -746,7 +749,7 @@ class DensifyConfig:
     def __post_init__(self) -> None:
         check_bool(self, 'enabled')
         check_range(self, 'block_gnss_deviation_max_m', 0.0, 1000.0, low_open=True)
-        check_bool(self, 'detach_runs', 'match_unaligned', 'split_pairs')
+        check_bool(self, 'detach_runs', 'match_unaligned', 'split_pairs', 'unaligned_when_gated')
         check_range(self, 'unaligned_points_per_megapixel', 0.0, 1e6)
         check_range(self, 'detach_window_images', 1, 10**6)
         check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)

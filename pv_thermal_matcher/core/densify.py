@@ -392,15 +392,20 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     # pulled back onto the GNSS predicted pairs a row off (3758-image survey, gated on the
     # split block: pair precision 99.1 -> 86.0 %).
     deviation = smoother.gnss_deviation_rms_m() if deviation_m is None else deviation_m
-    if deviation > config.block_gnss_deviation_max_m:
+    gated = deviation > config.block_gnss_deviation_max_m
+    if gated:
         stats.skipped = (f'the refined block strays {deviation:.2f} m from the GNSS track '
                          f'(> block_gnss_deviation_max_m {config.block_gnss_deviation_max_m})')
-        return stats
+        if not (lost and config.unaligned_when_gated):
+            return stats
+        stats.skipped += f'; only the pairs of the {len(lost)} unaligned images tried'
     poses = {c.stamp_ns: c.pose for c in smoother.camera_estimates() if c.aligned}
     poses.update(moved)  # a detached image left with no track of its own is matched too
     fh = frontend.config.matching.feature_height_m
     surfaces = _surfaces(smoother, poses, fh, ground_height_m, config.ground_cell_m)
     pairs = plan_pairs(smoother, poses, surfaces, config, overlap_min)
+    if gated:
+        pairs = [p for p in pairs if p[0] in lost or p[1] in lost]
     stats.candidate_pairs = len(pairs)
     partners: dict[int, list[int]] = {}
     last_use: dict[int, int] = {}

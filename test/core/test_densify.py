@@ -493,3 +493,31 @@ def test_faint_background_images_are_tied_on_made_up_points():
     # ... and no worse ones: fewer wrong ties, a higher share right.
     assert wrong1 <= wrong0, totals
     assert right1 / (right1 + wrong1) >= max(0.9, right0 / (right0 + wrong0)), totals
+
+
+@pytest.mark.parametrize('when_gated', [True, False])
+def test_a_gated_pass_still_tries_the_unaligned_images(frames, survey, when_gated):
+    # Image 13 is blank in the first reading (no tie: unaligned) and whole in the second; the
+    # block is judged against a limit it cannot meet, so only that image's pairs are tried.
+    k = 13
+    first = [dataclasses.replace(f, image=np.zeros_like(f.image)) if i == k else f
+             for i, f in enumerate(frames)]
+    pipe = _pipeline(4, block_gnss_deviation_max_m=1e-6, unaligned_when_gated=when_gated)
+    for f in first:
+        pipe.process(f)
+    final = pipe.finish(revisit=lambda: iter(frames))
+    stats = pipe.densify_stats
+    assert 'strays' in stats.skipped and stats.unaligned_predicted == 1
+    cam = {c.stamp_ns: c for c in final.cameras}[frames[k].stamp_ns]
+    if not when_gated:
+        assert stats.linked_pairs == 0 and not cam.aligned
+        return
+    assert 'unaligned' in stats.skipped
+    assert 1 <= stats.linked_pairs <= DensifyConfig().pairs_per_image_max and cam.aligned
+    # On the block (its error from the truth that of the other images), not a module off.
+    err = {c.stamp_ns: c.pose.position_enu_m - survey.truth.poses[c.stamp_ns].position_enu_m
+           for c in final.cameras if c.aligned}
+    block = np.median([e for s, e in err.items() if s != cam.stamp_ns], axis=0)
+    assert np.linalg.norm(err[cam.stamp_ns] - block) < 0.3, err[cam.stamp_ns] - block
+    metrics = tie_point_metrics(survey.truth, tie_rows(final.tie_points))
+    assert metrics['pair_precision'] >= 0.995
