@@ -425,15 +425,19 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
         stamp = int(frame.stamp_ns)
         if stamp not in partners and stamp not in last_use:
             continue
-        turn = bool(turns.get(stamp, False))
+        # Plain and made-up descriptions as its pairs need them (one extraction).
+        kinds = [upm for upm, wanted in ((0.0, stamp not in poor),
+                                         (config.unaligned_points_per_megapixel,
+                                          stamp in poor_partners)) if wanted]
         try:
-            new = None if stamp in poor else frontend.describe(frame, turn=turn)
-            new_poor = None if stamp not in poor_partners else frontend.describe(
-                frame, turn=turn, min_points_per_megapixel=config.unaligned_points_per_megapixel)
+            described = frontend.describe_variants(frame, turn=bool(turns.get(stamp, False)),
+                                                   points_per_megapixel=kinds)
             stats.images_described += 1
         except Exception:  # a bad image is a counted skip, never a stop
             stats.errors += 1
             continue
+        new = described[0] if stamp not in poor else None
+        new_poor = described[-1] if stamp in poor_partners else None
         for a in partners.get(stamp, ()):
             poor_pair = a in poor or stamp in poor
             old = (stored_poor if poor_pair else stored).get(a)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections import OrderedDict, defaultdict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -185,18 +185,25 @@ class Frontend:
             self.forget(stamp)
 
     def describe(self, frame: Frame, *, turn: bool = False,
-                 min_points_per_megapixel: float = 0.0) -> _Stored:
+                 points_per_megapixel: float = 0.0) -> _Stored:
         """An image's features as the window stores them, outside the window (the guided second
         pass, core.densify). ``turn``: it is a strip-end turn image (the slope criterion is
         skipped for its pairs and its alignment must be unambiguous by the turn margin).
-        ``min_points_per_megapixel`` > 0: at least this many points, the strongest weaker SIFT
+        ``points_per_megapixel`` > 0: at least this many points, the strongest weaker SIFT
         points making up the count whatever the lines (``PointConfig.contrast_threshold_min``).
         """
+        return self.describe_variants(frame, turn=turn,
+                                      points_per_megapixel=(points_per_megapixel,))[0]
+
+    def describe_variants(self, frame: Frame, *, turn: bool = False,
+                          points_per_megapixel: Sequence[float]) -> list[_Stored]:
+        """:meth:`describe` once per ``points_per_megapixel`` entry, from one extraction: the
+        descriptions share all but the points."""
         stats = FrameStats(stamp_ns=int(frame.stamp_ns))
-        gray, points, lines = self._extract(frame, stats, min_points_per_megapixel)
+        gray, point_sets, lines = self._extract(frame, stats, points_per_megapixel)
         small = align_image(gray, self._config.matching.align_scale)
-        return _Stored(int(frame.stamp_ns), frame.intrinsics, frame.prior, small, points, lines,
-                       -1, turn)
+        return [_Stored(int(frame.stamp_ns), frame.intrinsics, frame.prior, small, points, lines,
+                        -1, turn) for points in point_sets]
 
     def match_stored(self, old: _Stored, new: _Stored, pose_a: CameraPose, pose_b: CameraPose,
                      *, ground_height_m: float, surface_m: float) -> tuple[_Ties, FrameStats]:
@@ -234,22 +241,28 @@ class Frontend:
 
     # ------------------------------------------------------------------------------------------
 
-    def _extract(self, frame: Frame, stats: FrameStats, min_points_per_megapixel: float = 0.0
-                 ) -> tuple[np.ndarray, PointFeatures, LineFeatures]:
+    def _extract(self, frame: Frame, stats: FrameStats,
+                 points_per_megapixel: Sequence[float] = (0.0,)
+                 ) -> tuple[np.ndarray, list[PointFeatures], LineFeatures]:
+        """The grey image, one point set per ``points_per_megapixel`` entry (0: the configured
+        detection; > 0: made up to that many whatever the lines) and the lines; ``stats`` count
+        the first point set."""
         cfg = self._config
-        points_cfg, counted_lines = cfg.points, None
-        if min_points_per_megapixel > 0:
-            points_cfg = dataclasses.replace(
-                cfg.points, min_features_per_megapixel=min_points_per_megapixel)
-            counted_lines = 0
+
+        def point_sets(mask: np.ndarray | None, lines: int) -> list[PointFeatures]:
+            return [detect_points(gray, mask, cfg.points, lines=lines) if upm <= 0 else
+                    detect_points(gray, mask, dataclasses.replace(
+                        cfg.points, min_features_per_megapixel=upm))
+                    for upm in points_per_megapixel]
+
         t0 = self._clock()
         gray = feature_image(frame.image, frame.encoding, cfg.blocks)
         if cfg.mode == 'sift_baseline':
             stats.time_blocks_ms = self._ms(t0)
             t0 = self._clock()
-            points = detect_points(gray, None, points_cfg)
+            points = point_sets(None, 0)
             stats.time_points_ms = self._ms(t0)
-            stats.points_detected = len(points)
+            stats.points_detected = len(points[0])
             return gray, points, LineFeatures.empty()
         blocks = classify_blocks(frame.image, frame.encoding, gray, cfg.blocks)
         stats.pv_blocks, stats.background_blocks = blocks.pv_blocks, blocks.background_blocks
@@ -262,10 +275,9 @@ class Frontend:
         if blocks.pv_blocks and len(lines) < cfg.blocks.lineless_lines_per_pv_block * \
                 blocks.pv_blocks:
             point_mask = None  # no panels in view, whatever the palette says: points everywhere
-        points = detect_points(gray, point_mask, points_cfg,
-                               lines=len(lines) if counted_lines is None else counted_lines)
+        points = point_sets(point_mask, len(lines))
         stats.time_points_ms = self._ms(t0)
-        stats.lines_detected, stats.points_detected = len(lines), len(points)
+        stats.lines_detected, stats.points_detected = len(lines), len(points[0])
         return gray, points, lines
 
     def _pose_of(self, stored: _Stored, refined: Mapping[int, CameraPose]) -> CameraPose:
@@ -292,7 +304,7 @@ class Frontend:
     def _process(self, frame: Frame, stats: FrameStats, ground_height_m: float,
                  refined: Mapping[int, CameraPose]) -> list[TrackObservation]:
         cfg = self._config
-        gray, points, lines = self._extract(frame, stats)
+        gray, (points,), lines = self._extract(frame, stats)
         pose_b = self._predicted_pose(frame.prior.pose, refined)
         strip_id, turn = self._strips.update(frame.prior.pose.yaw_deg())
         stats.strip_end_turn = turn

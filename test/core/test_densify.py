@@ -473,7 +473,7 @@ def test_faint_background_images_are_tied_on_made_up_points():
     frontend = Frontend(pass_frontend_config(FrontendConfig(), config))
     totals = {}
     for upm in (0.0, config.unaligned_points_per_megapixel):
-        described = [frontend.describe(f, min_points_per_megapixel=upm) for f in frames]
+        described = [frontend.describe(f, points_per_megapixel=upm) for f in frames]
         right = wrong = 0
         for (fa, da), (fb, db) in itertools.pairwise(zip(frames, described, strict=True)):
             ties, _ = frontend.match_stored(
