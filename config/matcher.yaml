@@ -221,6 +221,8 @@ matcher_node:
     smoother.window_max_iterations: 6
     # LM iterations of the global refinement
     smoother.global_max_iterations: 40
+    # smoother.global_relative_error_tol (float; see PipelineConfig)
+    smoother.global_relative_error_tol: 1.0e-06
     # smoother.refine_max_observations (int; see PipelineConfig)
     smoother.refine_max_observations: 200000
     # ... but every image keeps at least this share of its tracks

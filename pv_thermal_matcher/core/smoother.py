@@ -62,6 +62,9 @@ X = gtsam.symbol_shorthand.X  # camera pose of image index i
 L = gtsam.symbol_shorthand.L  # tie point of track id j
 
 _SYMBOL_RE = re.compile(r'Symbol: ([a-zA-Z])(\d+)')
+# A window's LM stops at this relative cost decrease (it runs every image; the next windows
+# adjust its tie points again); the global refinement has its own (global_relative_error_tol).
+_WINDOW_RELATIVE_ERROR_TOL = 1e-4
 
 
 class TrackObservationLike(Protocol):
@@ -589,6 +592,7 @@ class Smoother:
                 mine = mine[:share]
             chosen.update(mine)
         self._solve(free, sorted(chosen), up, wide=wide, max_iterations=cfg.window_max_iterations,
+                    relative_error_tol=_WINDOW_RELATIVE_ERROR_TOL,
                     resolve=False, priors=_Priors(increments=True, increment_sigma_m=(
                         cfg.gnss_increment_sigma_m, cfg.gnss_increment_sigma_up_m),
                                                   increment_max_turn_deg=180.0,
@@ -1004,6 +1008,7 @@ class Smoother:
             chosen = self._select_within(tids, cfg.refine_max_observations)
         free = sorted({ci for tid in chosen for ci in self._tracks[tid].active_cams()})
         self._solve(free, chosen, up, wide=wide, max_iterations=cfg.global_max_iterations,
+                    relative_error_tol=cfg.global_relative_error_tol,
                     resolve=True, priors=_Priors(
                         increments=(cfg.gnss_increments_in_refinement if gnss_increments is None
                                     else gnss_increments),
@@ -1172,7 +1177,7 @@ class Smoother:
                                                gtsam.Pose3(ra.between(rb), np.zeros(3)), noise))
 
     def _optimize(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
-                  max_iterations: int, priors: _Priors
+                  max_iterations: int, relative_error_tol: float, priors: _Priors
                   ) -> tuple[gtsam.Values | None, list[tuple[int, int]]]:
         """LM on the window; variables GTSAM reports as indeterminant are dropped and retried."""
         free, tids = list(free), list(tids)
@@ -1182,7 +1187,7 @@ class Smoother:
                 return None, []
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(max_iterations)
-            params.setRelativeErrorTol(1e-4)
+            params.setRelativeErrorTol(relative_error_tol)
             params.setAbsoluteErrorTol(1e-6)
             try:
                 result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
@@ -1202,12 +1207,13 @@ class Smoother:
         return None, []
 
     def _solve(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
-               max_iterations: int, resolve: bool, priors: _Priors) -> None:
+               max_iterations: int, relative_error_tol: float, resolve: bool,
+               priors: _Priors) -> None:
         """Optimise, write back, reject (paper 2.2.3) and, when ``resolve``, solve again without
         the rejected observations. A window does not re-solve: the Cauchy kernel has already
         discounted what is rejected, and the next window adjusts those tie points again."""
         result, used = self._optimize(free, tids, up, wide=wide, max_iterations=max_iterations,
-                                      priors=priors)
+                                      relative_error_tol=relative_error_tol, priors=priors)
         if result is None:
             self._update_aligned(free)
             return
@@ -1215,7 +1221,8 @@ class Smoother:
             # Graduated kernel: from the wide solution, again with the real one.
             self._write_back(result, free, used)
             result, used = self._optimize(free, tids, up, wide=False,
-                                          max_iterations=max_iterations, priors=priors)
+                                          max_iterations=max_iterations,
+                                          relative_error_tol=relative_error_tol, priors=priors)
             if result is None:
                 self._update_aligned(free)
                 return
@@ -1224,7 +1231,8 @@ class Smoother:
         if rejected and resolve:
             # Tie points lost observations: solve once more without them (tie points updated).
             result, used = self._optimize(free, tids, up, wide=False,
-                                          max_iterations=max_iterations, priors=priors)
+                                          max_iterations=max_iterations,
+                                          relative_error_tol=relative_error_tol, priors=priors)
             if result is not None:
                 self._write_back(result, free, used)
         self._update_aligned(free)

@@ -203,7 +203,12 @@ def _yaml_value(value: Any) -> str:
     if isinstance(value, tuple):
         return '[' + ', '.join(_yaml_value(v) for v in value) + ']'
     if isinstance(value, float):
-        return repr(value)
+        text = repr(value)
+        # YAML 1.1 (PyYAML, ROS 2's parameter files) reads 1e-06 as a string: it wants a dot.
+        if 'e' in text and '.' not in text:
+            mantissa, exponent = text.split('e')
+            text = f'{mantissa}.0e{exponent}'
+        return text
     return str(value)
 
 

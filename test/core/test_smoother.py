@@ -154,6 +154,19 @@ def test_smoother_config_names_the_bad_field():
         SmootherConfig(pixel_sigma_px=-1.0)
 
 
+def test_global_refinement_runs_to_the_optimum_not_to_a_creeping_cost(run, survey):
+    """``global_relative_error_tol``: the block's soft modes lower the cost by little per LM
+    iteration, so a loose stopping rule leaves them short of the optimum (here 4 mm at 1e-4,
+    7 cm at 1e-2). The refinement at the default ends within a millimetre of LM run to 1e-12."""
+    sm = Smoother(dataclasses.replace(CONFIG, global_relative_error_tol=1e-12,
+                                      global_max_iterations=500))
+    _run(survey, sm)
+    sm.refine()
+    converged = np.array([e.pose.position_enu_m for e in sm.camera_estimates()])
+    refined = np.array([e.pose.position_enu_m for e in run[0].camera_estimates()])
+    assert np.abs(refined - converged).max() < 1e-3, np.abs(refined - converged).max()
+
+
 def test_global_refinement_matches_batch_lm_on_the_same_tie_points(run, survey):
     # Last in the module: batch_adjust() restarts the shared smoother from the priors.
     sm = run[0]
