@@ -222,7 +222,7 @@ matcher_node:
     # LM iterations of the global refinement
     smoother.global_max_iterations: 40
     # smoother.global_relative_error_tol (float; see PipelineConfig)
-    smoother.global_relative_error_tol: 1.0e-06
+    smoother.global_relative_error_tol: 0.0001
     # smoother.refine_max_observations (int; see PipelineConfig)
     smoother.refine_max_observations: 200000
     # ... but every image keeps at least this share of its tracks

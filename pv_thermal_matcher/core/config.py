@@ -565,10 +565,14 @@ class SmootherConfig:
     global_max_iterations: int = 40  # LM iterations of the global refinement
     # ... which stops when an iteration lowers the cost by less than this fraction. The
     # block's soft modes (a region's roll with a sideways shift of its points) cost little, so
-    # GTSAM's usual 1e-5..1e-4 stops them early: at 1e-4 the real-kernel solve after the wide
-    # one ran 0 iterations on the dense 1000-image survey (batch LM on its final tie points:
-    # rotation 0.165 -> 0.150 deg at 1e-9, 17 iterations; perfect ties 0.40 -> 0.19 deg).
-    global_relative_error_tol: float = 1e-6
+    # 1e-4 stops them early: the real-kernel solve after the wide one ran 0 iterations on the
+    # dense 1000-image survey (batch LM on its final tie points: rotation 0.165 -> 0.150 deg at
+    # 1e-9, 17 iterations; perfect ties 0.40 -> 0.19 deg). But the pipeline's cuts and splits
+    # were tuned on the 1e-4 solutions: at 1e-6 end to end dense 0.126 -> 0.120 m, 0.147 ->
+    # 0.157 deg, utility 0.122 -> 0.123 m, 0.125 -> 0.117 deg (noise), and the split test's
+    # strips (test_densify) followed the GNSS to 0.35 m instead of 0.19 m (909 tracks split,
+    # not 614). So 1e-4 until the cuts are judged on converged blocks.
+    global_relative_error_tol: float = 1e-4
     # Observations in the global LM at most (0: no limit); beyond it each image gets an equal
     # share from its longest tracks (the largest share within the limit; the limit was once
     # only divided by the images, and long tracks took the LM to 333k observations at 1000
@@ -578,9 +582,10 @@ class SmootherConfig:
     # instead of 400k on the dense 1000-image survey (process_bag): cameras 0.448 vs 0.439 m
     # (3D, after similarity), rotation 0.334 vs 0.335 deg, peak RSS 1.23 GB; at 3758 images
     # peak RSS 2.52 GB (2.98 GB with 400k and the previous front end), refinement 315 s.
-    # Session 15, 400k with the converged LM below: batch LM on the dense survey's final tie
-    # points 0.150 -> 0.121 deg, but end to end (process_bag) dense 997 -> 990 aligned, Z
-    # 0.051 -> 0.127 m, utility 0.122 -> 0.213 m (3D), peak RSS 0.91 -> 1.30 GB: not kept.
+    # Session 15, 400k with the LM converged to 1e-6 (above): batch LM on the dense survey's
+    # final tie points 0.150 -> 0.121 deg, but end to end (process_bag) dense 997 -> 990
+    # aligned, Z 0.051 -> 0.127 m, utility 0.122 -> 0.213 m (3D), peak RSS 0.91 -> 1.30 GB:
+    # not kept.
     refine_max_observations: int = 200_000
     refine_min_share: int = 20  # ... but every image keeps at least this share of its tracks
     # refine() restarts from the priors when the solution strays from GNSS by more than this

@@ -154,17 +154,22 @@ def test_smoother_config_names_the_bad_field():
         SmootherConfig(pixel_sigma_px=-1.0)
 
 
-def test_global_refinement_runs_to_the_optimum_not_to_a_creeping_cost(run, survey):
+def test_the_global_lm_stops_at_its_relative_tolerance(run, survey):
     """``global_relative_error_tol``: the block's soft modes lower the cost by little per LM
-    iteration, so a loose stopping rule leaves them short of the optimum (here 4 mm at 1e-4,
-    7 cm at 1e-2). The refinement at the default ends within a millimetre of LM run to 1e-12."""
-    sm = Smoother(dataclasses.replace(CONFIG, global_relative_error_tol=1e-12,
-                                      global_max_iterations=500))
-    _run(survey, sm)
-    sm.refine()
-    converged = np.array([e.pose.position_enu_m for e in sm.camera_estimates()])
-    refined = np.array([e.pose.position_enu_m for e in run[0].camera_estimates()])
-    assert np.abs(refined - converged).max() < 1e-3, np.abs(refined - converged).max()
+    iteration, so the stopping rule decides how near the optimum the refinement ends: at 1e-6
+    within a millimetre of LM run to 1e-12, at the default (1e-4) millimetres off (4 mm here;
+    the default stays until the pipeline's cuts are judged on converged blocks, see config)."""
+    def refined(tol):
+        sm = Smoother(dataclasses.replace(CONFIG, global_relative_error_tol=tol,
+                                          global_max_iterations=500))
+        _run(survey, sm)
+        sm.refine()
+        return np.array([e.pose.position_enu_m for e in sm.camera_estimates()])
+
+    converged, tight = refined(1e-12), refined(1e-6)
+    default = np.array([e.pose.position_enu_m for e in run[0].camera_estimates()])
+    assert np.abs(tight - converged).max() < 1e-3, np.abs(tight - converged).max()
+    assert np.abs(default - converged).max() > 2e-3, np.abs(default - converged).max()
 
 
 def test_global_refinement_matches_batch_lm_on_the_same_tie_points(run, survey):
