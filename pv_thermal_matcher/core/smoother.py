@@ -67,6 +67,15 @@ _SYMBOL_RE = re.compile(r'Symbol: ([a-zA-Z])(\d+)')
 _WINDOW_RELATIVE_ERROR_TOL = 1e-4
 
 
+def _lm_params(max_iterations: int, relative_error_tol: float) -> gtsam.LevenbergMarquardtParams:
+    """When a solve's LM stops."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(relative_error_tol)
+    params.setAbsoluteErrorTol(1e-6)
+    return params
+
+
 class TrackObservationLike(Protocol):
     """What the smoother needs of a frontend observation (core.frontend.TrackObservation)."""
 
@@ -591,8 +600,8 @@ class Smoother:
                 mine.sort(key=lambda tid: (-sum(self._tracks[tid].active), tid))
                 mine = mine[:share]
             chosen.update(mine)
-        self._solve(free, sorted(chosen), up, wide=wide, max_iterations=cfg.window_max_iterations,
-                    relative_error_tol=_WINDOW_RELATIVE_ERROR_TOL,
+        self._solve(free, sorted(chosen), up, wide=wide,
+                    lm=_lm_params(cfg.window_max_iterations, _WINDOW_RELATIVE_ERROR_TOL),
                     resolve=False, priors=_Priors(increments=True, increment_sigma_m=(
                         cfg.gnss_increment_sigma_m, cfg.gnss_increment_sigma_up_m),
                                                   increment_max_turn_deg=180.0,
@@ -1007,8 +1016,8 @@ class Smoother:
         if cfg.refine_max_observations and total > cfg.refine_max_observations:
             chosen = self._select_within(tids, cfg.refine_max_observations)
         free = sorted({ci for tid in chosen for ci in self._tracks[tid].active_cams()})
-        self._solve(free, chosen, up, wide=wide, max_iterations=cfg.global_max_iterations,
-                    relative_error_tol=cfg.global_relative_error_tol,
+        self._solve(free, chosen, up, wide=wide,
+                    lm=_lm_params(cfg.global_max_iterations, cfg.global_relative_error_tol),
                     resolve=True, priors=_Priors(
                         increments=(cfg.gnss_increments_in_refinement if gnss_increments is None
                                     else gnss_increments),
@@ -1177,7 +1186,7 @@ class Smoother:
                                                gtsam.Pose3(ra.between(rb), np.zeros(3)), noise))
 
     def _optimize(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
-                  max_iterations: int, relative_error_tol: float, priors: _Priors
+                  lm: gtsam.LevenbergMarquardtParams, priors: _Priors
                   ) -> tuple[gtsam.Values | None, list[tuple[int, int]]]:
         """LM on the window; variables GTSAM reports as indeterminant are dropped and retried."""
         free, tids = list(free), list(tids)
@@ -1185,12 +1194,8 @@ class Smoother:
             graph, values, used = self._build(free, tids, wide=wide, priors=priors)
             if not used:
                 return None, []
-            params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(max_iterations)
-            params.setRelativeErrorTol(relative_error_tol)
-            params.setAbsoluteErrorTol(1e-6)
             try:
-                result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+                result = gtsam.LevenbergMarquardtOptimizer(graph, values, lm).optimize()
                 return result, used
             except RuntimeError as exc:
                 m = _SYMBOL_RE.search(str(exc))
@@ -1207,22 +1212,18 @@ class Smoother:
         return None, []
 
     def _solve(self, free: list[int], tids: list[int], up: SmootherUpdate, *, wide: bool,
-               max_iterations: int, relative_error_tol: float, resolve: bool,
-               priors: _Priors) -> None:
+               lm: gtsam.LevenbergMarquardtParams, resolve: bool, priors: _Priors) -> None:
         """Optimise, write back, reject (paper 2.2.3) and, when ``resolve``, solve again without
         the rejected observations. A window does not re-solve: the Cauchy kernel has already
         discounted what is rejected, and the next window adjusts those tie points again."""
-        result, used = self._optimize(free, tids, up, wide=wide, max_iterations=max_iterations,
-                                      relative_error_tol=relative_error_tol, priors=priors)
+        result, used = self._optimize(free, tids, up, wide=wide, lm=lm, priors=priors)
         if result is None:
             self._update_aligned(free)
             return
         if wide:
             # Graduated kernel: from the wide solution, again with the real one.
             self._write_back(result, free, used)
-            result, used = self._optimize(free, tids, up, wide=False,
-                                          max_iterations=max_iterations,
-                                          relative_error_tol=relative_error_tol, priors=priors)
+            result, used = self._optimize(free, tids, up, wide=False, lm=lm, priors=priors)
             if result is None:
                 self._update_aligned(free)
                 return
@@ -1230,9 +1231,7 @@ class Smoother:
         rejected = self._reject(used, up)
         if rejected and resolve:
             # Tie points lost observations: solve once more without them (tie points updated).
-            result, used = self._optimize(free, tids, up, wide=False,
-                                          max_iterations=max_iterations,
-                                          relative_error_tol=relative_error_tol, priors=priors)
+            result, used = self._optimize(free, tids, up, wide=False, lm=lm, priors=priors)
             if result is not None:
                 self._write_back(result, free, used)
         self._update_aligned(free)

@@ -9,6 +9,7 @@ from pv_thermal_matcher.core.config import SyncConfig, flatten
 from pv_thermal_matcher.core.errors import ConfigError
 from pv_thermal_matcher.ros.params import (
     NodeConfig,
+    _yaml_value,
     defaults_yaml,
     parameter_specs,
     pipeline_config_class,
@@ -52,3 +53,11 @@ def test_bad_values_are_refused_naming_the_field(name, value, needle):
 def test_preset_holds_every_parameter_at_its_current_default():
     # Regenerate with: python -m pv_thermal_matcher.ros.params > config/matcher.yaml
     assert PRESET.read_text() == defaults_yaml()
+
+
+@pytest.mark.parametrize('value', [1e-06, 2e-05, 1e+20, -3e-07, 0.0001, 1.5, 0.0])
+def test_floats_are_written_as_yaml_floats(value):
+    """PyYAML (YAML 1.1, ROS 2's parameter files) reads ``1e-06`` as a string: the preset
+    writes exponents with a dot, so every float default reads back as the same float."""
+    read = yaml.safe_load(f'x: {_yaml_value(value)}')['x']
+    assert isinstance(read, float) and read == value, (_yaml_value(value), read)
