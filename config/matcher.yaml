@@ -227,6 +227,12 @@ matcher_node:
     smoother.refine_max_observations: 200000
     # ... but every image keeps at least this share of its tracks
     smoother.refine_min_share: 20
+    # smoother.refine_share_cells (int; see PipelineConfig)
+    smoother.refine_share_cells: 3
+    # smoother.refine_tile_sweeps (int; see PipelineConfig)
+    smoother.refine_tile_sweeps: 1
+    # smoother.refine_tile_core_fraction (float; see PipelineConfig)
+    smoother.refine_tile_core_fraction: 0.5
     # smoother.refine_restart_gnss_rms_m (float; see PipelineConfig)
     smoother.refine_restart_gnss_rms_m: 1.0
     # smoother.refine_from_priors_above_m (float; see PipelineConfig)

@@ -588,6 +588,15 @@ class SmootherConfig:
     # not kept.
     refine_max_observations: int = 200_000
     refine_min_share: int = 20  # ... but every image keeps at least this share of its tracks
+    # ... a share split evenly over a cells x cells grid of the image: a nadir camera's roll
+    # and pitch are held by the perspective of its points far from the centre, and the
+    # longest tracks alone may cluster (1: the image's share as a whole).
+    refine_share_cells: int = 3
+    # ... then the block again in overlapping tiles with every observation each tile sees
+    # (Smoother._sweep_tiles; 0 sweeps: off): a core of this fraction of
+    # refine_max_observations grown to all of it, the rest of the block fixed.
+    refine_tile_sweeps: int = 1
+    refine_tile_core_fraction: float = 0.5
     # refine() restarts from the priors when the solution strays from GNSS by more than this
     # (per-axis RMS after the median offset): 998 images in strips of ~100, window by window,
     # drifted to 2-4 m and LM from there stopped at 1-2 m; from the priors it reached 0.04 m.
@@ -630,6 +639,7 @@ class SmootherConfig:
         for name in ('min_resection_points', 'window_images', 'window_max_tie_points',
                      'window_max_iterations',
                      'global_max_iterations', 'refine_max_observations', 'refine_min_share',
+                     'refine_tile_sweeps', 'refine_share_cells',
                      'min_aligned_observations', 'post_adjustment_max_rounds'):
             if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int):
                 msg = f'SmootherConfig.{name} must be an integer, got {getattr(self, name)!r}'
@@ -642,6 +652,9 @@ class SmootherConfig:
         check_range(self, 'global_relative_error_tol', 0.0, 1.0)
         check_range(self, 'refine_max_observations', 0, 10**9)
         check_range(self, 'refine_min_share', 1, 10**6)
+        check_range(self, 'refine_tile_sweeps', 0, 10)
+        check_range(self, 'refine_share_cells', 1, 20)
+        check_range(self, 'refine_tile_core_fraction', 0.0, 1.0, low_open=True)
         check_range(self, 'min_aligned_observations', 1, 10000)
         check_range(self, 'post_adjustment_max_rounds', 0, 100)
         check_bool(self, 'gnss_increments_in_refinement', 'global_refinement')

@@ -352,7 +352,8 @@ class Pipeline:
             # A block searched for detached runs is refined without the GNSS increments (they
             # spread a run's step into its neighbours); the last refinement has them.
             searched = second_pass or cut_only
-            up = self.smoother.refine(gnss_increments=False if searched else None)
+            up = self.smoother.refine(gnss_increments=False if searched else None,
+                                      tiles=not searched)
             release_freed_memory()  # the LM's freed GBs, before the exports allocate
             stats = DensifyStats()
             first_deviation_m = deviation_after_cut(self.smoother, cfg.densify) \
@@ -360,19 +361,21 @@ class Pipeline:
             if searched and split_disagreeing(self.smoother, cfg.densify, stats):
                 # Strips tied a row off bend towards each other: refined apart first, so the
                 # run detector sees the block the GNSS holds (the gate judged it before).
-                up = self.smoother.refine(gnss_increments=False)
+                up = self.smoother.refine(gnss_increments=False, tiles=False)
                 release_freed_memory()
             if second_pass:
                 self.densify_stats = self._densify(revisit(), stats, first_deviation_m)
                 if self.densify_stats.changed_block:
-                    up = self.smoother.refine(gnss_increments=False)
+                    up = self.smoother.refine(gnss_increments=False, tiles=False)
                     release_freed_memory()
                     up = self._cut_for_good(cfg.densify.detach_after_pass_rounds, up)
             elif cut_only:
                 stats.skipped = 'no second pass (only the cut of detached runs)'
                 self.densify_stats = stats
                 up = self._cut_for_good(cfg.densify.detach_rounds_without_pass, up)
-            if searched and cfg.smoother.gnss_increments_in_refinement:
+            # ... and the tiles (both only here: they spread or smooth what the cuts judge).
+            if searched and (cfg.smoother.gnss_increments_in_refinement
+                             or cfg.smoother.refine_tile_sweeps):
                 up = self.smoother.refine()
                 release_freed_memory()
             # The global solution judges every observation again: its counts replace the
@@ -393,7 +396,7 @@ class Pipeline:
             if not detach_after_pass(self.smoother, self.config.densify, self.densify_stats,
                                      cut):
                 break
-            up = self.smoother.refine(gnss_increments=False)
+            up = self.smoother.refine(gnss_increments=False, tiles=False)
             release_freed_memory()
         return up
 

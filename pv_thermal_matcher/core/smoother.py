@@ -99,6 +99,7 @@ class SmootherUpdate:
     tracks: tuple[int, ...] = ()  # track ids created or updated
     rejected_by_stamp: dict[int, int] = field(default_factory=dict)
     restarted: bool = False  # refine(): the solution strayed from GNSS; restarted from priors
+    tiles: int = 0  # tile solves after a capped global solve (_sweep_tiles)
     time_ms: float = 0.0
 
 
@@ -927,12 +928,16 @@ class Smoother:
             self._update_aligned(range(len(self._cams)))
         return counts
 
-    def refine(self, *, gnss_increments: bool | None = None) -> SmootherUpdate:
+    def refine(self, *, gnss_increments: bool | None = None, tiles: bool = True
+               ) -> SmootherUpdate:
         """Global batch LM over every image, from the incremental solution, with the
         post-adjustment rejection; ``rejected_by_stamp`` tells which images lost what.
         ``gnss_increments`` overrides ``gnss_increments_in_refinement`` for this call (a
         refinement whose block is searched for detached runs goes without: the increments
-        spread a run's step into its neighbours).
+        spread a run's step into its neighbours). ``tiles``: after a capped global solve, the
+        sweeps of ``refine_tile_sweeps`` (:meth:`_sweep_tiles`); the pipeline's intermediate
+        refinements go without (they judge the block's shape, and the tiles cost a global solve
+        each).
 
         A window-by-window solution can drift along long strips (metres after ~100 images),
         and LM from a bent block stops in a bent block. When the solution strays from the GNSS
@@ -947,7 +952,7 @@ class Smoother:
         limit = self.config.refine_restart_gnss_rms_m
         if self.gnss_deviation_rms_m() > self.config.refine_from_priors_above_m:
             # Bent by metres: the priors are the better start (see the config).
-            up = self.batch_adjust(gnss_increments=gnss_increments)
+            up = self.batch_adjust(gnss_increments=gnss_increments, tiles=tiles)
             up.restarted = True
             up.time_ms = (time.perf_counter() - t0) * 1e3
             return up
@@ -958,10 +963,10 @@ class Smoother:
             t.activate_all()
         # Tracks that could not be triangulated early may have enough aligned views now.
         self._triangulate([tid for tid, t in self._tracks.items() if t.point is None], up)
-        self._global(up, wide=False, gnss_increments=gnss_increments)
+        self._global(up, wide=False, gnss_increments=gnss_increments, tiles=tiles)
         if self.gnss_deviation_rms_m() > limit or \
                 self.attitude_deviation_deg() > self.config.refine_restart_attitude_deg:
-            up = self.batch_adjust(gnss_increments=gnss_increments)
+            up = self.batch_adjust(gnss_increments=gnss_increments, tiles=tiles)
             up.restarted = True
         up.time_ms = (time.perf_counter() - t0) * 1e3
         return up
@@ -986,7 +991,8 @@ class Smoother:
                   for c in self._cams if c.aligned]
         return float(np.median(angles)) if angles else 0.0
 
-    def batch_adjust(self, *, gnss_increments: bool | None = None) -> SmootherUpdate:
+    def batch_adjust(self, *, gnss_increments: bool | None = None, tiles: bool = True
+                     ) -> SmootherUpdate:
         """Batch LM from the priors on the same tie points: the reference the incremental
         solution and ``refine()`` are measured against. Every pose goes back to its prior, every
         track is triangulated from the priors, then a wide-kernel solve, the real kernel, the
@@ -1000,11 +1006,12 @@ class Smoother:
             t.point = None
             t.activate_all()
         self._triangulate(list(self._tracks), up)
-        self._global(up, wide=True, gnss_increments=gnss_increments)
+        self._global(up, wide=True, gnss_increments=gnss_increments, tiles=tiles)
         up.time_ms = (time.perf_counter() - t0) * 1e3
         return up
 
-    def _global(self, up: SmootherUpdate, *, wide: bool, gnss_increments: bool | None) -> None:
+    def _global(self, up: SmootherUpdate, *, wide: bool, gnss_increments: bool | None,
+                tiles: bool) -> None:
         """The global solve on all tie points, or when they exceed ``refine_max_observations``
         on the best-observed ones (an equal share per image: memory and time stay bounded at
         thousands of images); every other tie point is then triangulated again at the adjusted
@@ -1014,18 +1021,21 @@ class Smoother:
         total = sum(sum(self._tracks[tid].active) for tid in tids)
         chosen = tids
         if cfg.refine_max_observations and total > cfg.refine_max_observations:
-            chosen = self._select_within(tids, cfg.refine_max_observations)
+            # The share's grid only in the last refinement (with the tiles): the ones before
+            # judge the block's shape for the cuts and the pass, tuned on the whole shares.
+            chosen = self._select_within(tids, cfg.refine_max_observations,
+                                         cells=cfg.refine_share_cells if tiles else 1)
         free = sorted({ci for tid in chosen for ci in self._tracks[tid].active_cams()})
-        self._solve(free, chosen, up, wide=wide,
-                    lm=_lm_params(cfg.global_max_iterations, cfg.global_relative_error_tol),
-                    resolve=True, priors=_Priors(
-                        increments=(cfg.gnss_increments_in_refinement if gnss_increments is None
-                                    else gnss_increments),
-                        increment_sigma_m=(cfg.refine_gnss_increment_sigma_m,
-                                           cfg.refine_gnss_increment_sigma_up_m),
-                        increment_max_turn_deg=cfg.refine_gnss_increment_max_turn_deg,
-                        attitude_scale=cfg.refine_attitude_sigma_scale,
-                        relative_attitude_sigma_deg=cfg.refine_relative_attitude_sigma_deg))
+        lm = _lm_params(cfg.global_max_iterations, cfg.global_relative_error_tol)
+        priors = _Priors(
+            increments=(cfg.gnss_increments_in_refinement if gnss_increments is None
+                        else gnss_increments),
+            increment_sigma_m=(cfg.refine_gnss_increment_sigma_m,
+                               cfg.refine_gnss_increment_sigma_up_m),
+            increment_max_turn_deg=cfg.refine_gnss_increment_max_turn_deg,
+            attitude_scale=cfg.refine_attitude_sigma_scale,
+            relative_attitude_sigma_deg=cfg.refine_relative_attitude_sigma_deg)
+        self._solve(free, chosen, up, wide=wide, lm=lm, resolve=True, priors=priors)
         picked = set(chosen)
         rest = [tid for tid in tids if tid not in picked]
         for tid in rest:
@@ -1036,36 +1046,92 @@ class Smoother:
         if pairs:
             self._reject(pairs, up)
         self._update_aligned(range(len(self._cams)))
+        if tiles and len(chosen) < len(tids):
+            for _ in range(cfg.refine_tile_sweeps):
+                self._sweep_tiles(up, lm, priors)
 
-    def _select_within(self, tids: list[int], budget: int) -> list[int]:
+    def _sweep_tiles(self, up: SmootherUpdate, lm: gtsam.LevenbergMarquardtParams,
+                     priors: _Priors) -> None:
+        """The block again in overlapping tiles, each with every tie point it observes: the
+        capped global solve holds the block's shape with an equal share per image, a tile adds
+        the information of all the other observations (a nadir camera's roll and pitch are held
+        by the perspective of points far from the image centre, a weak term that a share of
+        the observations resolves poorly). Tiles are bands across the block's long axis (the
+        principal axis of the camera positions), each a core of
+        ``refine_tile_core_fraction x refine_max_observations`` observations grown on both
+        sides to ``refine_max_observations``; the images outside a tile are fixed cameras."""
+        cfg = self.config
+        budget = cfg.refine_max_observations
+        count = np.zeros(len(self._cams), dtype=np.int64)
+        for t in self._tracks.values():
+            if t.point is not None:
+                np.add.at(count, t.active_cams(), 1)
+        cams = np.array([ci for ci, c in enumerate(self._cams) if c.aligned and count[ci]])
+        if len(cams) < 2:
+            return
+        xy = np.array([self._cams[ci].pose.translation()[:2] for ci in cams])
+        xy -= xy.mean(axis=0)
+        axis = np.linalg.svd(xy, full_matrices=False)[2][0]
+        cams = cams[np.argsort(xy @ axis, kind='stable')]
+        cum = np.concatenate([[0], np.cumsum(count[cams])])
+        core = max(1.0, cfg.refine_tile_core_fraction * budget)
+        edges = np.searchsorted(cum, np.arange(core, cum[-1], core), side='left')
+        bounds = [0, *sorted({int(e) for e in edges if 0 < e < len(cams)}), len(cams)]
+        for lo, hi in zip(bounds[:-1], bounds[1:]):
+            while cum[hi] - cum[lo] < budget and (lo > 0 or hi < len(cams)):
+                lo, hi = max(0, lo - 1), min(len(cams), hi + 1)
+            free = sorted(int(ci) for ci in cams[lo:hi])
+            free_set = set(free)
+            tids = sorted(tid for tid, t in self._tracks.items() if t.point is not None
+                          and any(ci in free_set for ci in t.active_cams()))
+            self._solve(free, tids, up, wide=False, lm=lm, resolve=True, priors=priors)
+        up.tiles += len(bounds) - 1
+
+    def _select_within(self, tids: list[int], budget: int, *, cells: int = 1) -> list[int]:
         """The largest equal share per image (:meth:`_select`) whose tracks hold at most
         ``budget`` observations; ``refine_min_share`` when even that share holds more. Long
         tracks fill an image's share several times over, so a share of budget / images alone
         overshot it: 333k observations for 200k at 1000 images."""
         length = {tid: sum(self._tracks[tid].active) for tid in tids}
         order = sorted(tids, key=lambda j: (-length[j], j))
+        slots = [self._share_slots(tid, cells) for tid in order]
         lo = self.config.refine_min_share
         hi = max(lo, budget // max(1, len(self._cams)))
-        best = self._select(order, lo)
+        best = self._select(order, slots, lo, cells)
         while lo < hi:
             mid = (lo + hi + 1) // 2
-            chosen = self._select(order, mid)
+            chosen = self._select(order, slots, mid, cells)
             if sum(length[t] for t in chosen) <= budget:
                 lo, best = mid, chosen
             else:
                 hi = mid - 1
         return best
 
-    def _select(self, order: list[int], per_image: int) -> list[int]:
-        """Tracks of ``order`` (longest first), each taken while one of its images has fewer
-        than ``per_image`` observations from the tracks taken so far; sorted by id."""
-        count = np.zeros(len(self._cams), dtype=np.int64)
+    def _share_slots(self, tid: int, n: int) -> np.ndarray:
+        """The share cells (image index x n^2 + cell of the image's n x n grid) of a track's
+        active observations."""
+        t = self._tracks[tid]
+        ks = [k for k, a in enumerate(t.active) if a]
+        cams = np.array([t.cams[k] for k in ks], dtype=np.int64)
+        uv = np.array([t.uv_at(k) for k in ks], dtype=np.float64).reshape(-1, 2)
+        size = np.array([[self._cams[ci].intrinsics.width_px, self._cams[ci].intrinsics.height_px]
+                         for ci in cams], dtype=np.float64).reshape(-1, 2)
+        cell = np.clip((uv / size * n).astype(np.int64), 0, n - 1)
+        return cams * (n * n) + cell[:, 1] * n + cell[:, 0]
+
+    def _select(self, order: list[int], slots: list[np.ndarray], per_image: int, n: int
+                ) -> list[int]:
+        """Tracks of ``order`` (longest first), each taken while one of its observations' share
+        cells (:meth:`_share_slots`) holds fewer than its part of ``per_image`` (an equal part
+        per cell of the n x n grid) from the tracks taken so far; sorted by id."""
+        cells = n * n
+        quota = max(1, per_image // cells)
+        count = np.zeros(len(self._cams) * cells, dtype=np.int64)
         chosen = []
-        for tid in order:
-            cams = self._tracks[tid].active_cams()
-            if np.any(count[cams] < per_image):
+        for tid, slot in zip(order, slots):
+            if np.any(count[slot] < quota):
                 chosen.append(tid)
-                count[cams] += 1
+                count[slot] += 1
         return sorted(chosen)
 
     def _build(self, free: list[int], tids: list[int], *, wide: bool, priors: _Priors

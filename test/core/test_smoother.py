@@ -399,3 +399,49 @@ def test_global_solve_keeps_to_its_observation_budget_with_a_share_for_every_ima
     pos, _ = _errors(survey, sm)
     pos_full, _ = _errors(survey, full)
     assert np.median(pos) < 1.5 * np.median(pos_full) + 0.01, (pos, pos_full)
+
+
+def _tie_rms_px(sm):
+    """RMS reprojection residual (px) of every active observation on a triangulated tie point
+    in an aligned image: what the tie points say of the poses, all of them."""
+    pairs = [(tid, k) for tid, t in sm._tracks.items() if t.point is not None
+             for k, (ci, a) in enumerate(zip(t.cams, t.active)) if a and sm._cams[ci].aligned]
+    res = sm._residual_norms(pairs)
+    res = res[np.isfinite(res)]
+    return float(np.sqrt(np.mean(np.minimum(res, 3.0) ** 2)))
+
+
+def test_a_capped_refinement_spreads_each_share_over_the_image_and_tiles_every_tie_point(
+        survey):
+    """Beyond the budget the last refinement splits each image's share over a 3 x 3 grid of the
+    image (every cell with tie points gets its part: the points far from the centre hold roll
+    and pitch), and then solves the block again in overlapping tiles with all their tie
+    points: its poses fit all the tie points nearly as well as a solve with all of them in,
+    better than the capped solve's alone."""
+    full = Smoother(CONFIG)
+    _run(survey, full)
+    full.refine()
+    budget = full.observation_counts()[0] // 4
+    capped = dataclasses.replace(CONFIG, refine_max_observations=budget, refine_min_share=5)
+    sm = Smoother(capped)
+    _run(survey, sm)
+    tids = sorted(tid for tid, t in sm._tracks.items() if t.point is not None)
+    chosen = set(sm._select_within(tids, budget, cells=3))
+    cells = np.zeros((len(sm._cams), 9, 2), dtype=int)  # [image, cell, (available, chosen)]
+    for tid in tids:
+        for slot in sm._share_slots(tid, 3):
+            cells[slot // 9, slot % 9, 0] += 1
+            cells[slot // 9, slot % 9, 1] += tid in chosen
+    have = cells[:, :, 0] > 0
+    assert np.all(cells[:, :, 1][have] > 0)
+    assert have.sum() > 5 * len(sm._cams)  # the survey's images have tie points in most cells
+    untiled = Smoother(dataclasses.replace(capped, refine_tile_sweeps=0))
+    _run(survey, untiled)
+    untiled.refine()
+    up = sm.refine()
+    assert up.tiles >= 3
+    assert all(c.aligned for c in sm.camera_estimates())
+    rms, rms_untiled, rms_full = _tie_rms_px(sm), _tie_rms_px(untiled), _tie_rms_px(full)
+    # measured: 0.548 px tiled, 0.560 px untiled, 0.546 px with every tie point in the LM
+    assert rms < rms_untiled - 0.005, (rms, rms_untiled)
+    assert rms - rms_full < 0.3 * (rms_untiled - rms_full), (rms, rms_untiled, rms_full)
