@@ -215,10 +215,10 @@ def test_a_solution_rolled_off_its_attitude_priors_is_refined_from_the_priors(su
     solve = sm._global
     calls = []
 
-    def stays_put_once(up, wide, gnss_increments):
+    def stays_put_once(up, wide, gnss_increments, tiles):
         calls.append(wide)
         if len(calls) > 1:
-            solve(up, wide=wide, gnss_increments=gnss_increments)
+            solve(up, wide=wide, gnss_increments=gnss_increments, tiles=tiles)
 
     sm._global = stays_put_once
     up = sm.refine()
