@@ -1082,8 +1082,9 @@ class Smoother:
                 lo, hi = max(0, lo - 1), min(len(cams), hi + 1)
             free = sorted(int(ci) for ci in cams[lo:hi])
             free_set = set(free)
-            tids = sorted(tid for tid, t in self._tracks.items() if t.point is not None
-                          and any(ci in free_set for ci in t.active_cams()))
+            tids = sorted(tid for tid in {tid for ci in free for tid in self._cams[ci].tracks}
+                          if self._tracks[tid].point is not None
+                          and free_set.intersection(self._tracks[tid].active_cams()))
             self._solve(free, tids, up, wide=False, lm=lm, resolve=True, priors=priors)
         up.tiles += len(bounds) - 1
 
@@ -1113,6 +1114,8 @@ class Smoother:
         t = self._tracks[tid]
         ks = [k for k, a in enumerate(t.active) if a]
         cams = np.array([t.cams[k] for k in ks], dtype=np.int64)
+        if n == 1:
+            return cams
         uv = np.array([t.uv_at(k) for k in ks], dtype=np.float64).reshape(-1, 2)
         size = np.array([[self._cams[ci].intrinsics.width_px, self._cams[ci].intrinsics.height_px]
                          for ci in cams], dtype=np.float64).reshape(-1, 2)
