@@ -109,6 +109,8 @@ matcher_node:
     frontend.matching.chain_offsets: true
     # frontend.matching.offset_tolerance_m (float; see PipelineConfig)
     frontend.matching.offset_tolerance_m: 0.4
+    # frontend.matching.family_merge_votes (int; see PipelineConfig)
+    frontend.matching.family_merge_votes: 3
     # frontend.matching.offset_predictions (bool; see PipelineConfig)
     frontend.matching.offset_predictions: true
     # frontend.matching.offset_at_ties (bool; see PipelineConfig)
@@ -317,6 +319,10 @@ matcher_node:
     ground_height_free_images: 5
     # ground_height_max_step_m (float; see PipelineConfig)
     ground_height_max_step_m: 0.1
+    # ground_height_source (str; see PipelineConfig)
+    ground_height_source: 'raw_ties'
+    # ground_height_raw_images (int; see PipelineConfig)
+    ground_height_raw_images: 15
     # predict_from_refined_poses (bool; see PipelineConfig)
     predict_from_refined_poses: false
     # flight_height_candidates_m (list of float; see PipelineConfig)

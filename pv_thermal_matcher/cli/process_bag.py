@@ -284,6 +284,12 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
     if probe is not None and probe.applied:
         notes.append(f'flight height measured from the first pairs: {probe.measured_m:.1f} m '
                      f'(flight_height_m {run.pipeline.config.flight_height_m:g} m not used)')
+    held = run.pipeline.frontend.held_counts()
+    lost = held['turn_expired'] + held['family_rejected'] + held['family_expired']
+    if lost:
+        notes.append(f'held pairs dropped: {held["turn_expired"]} turn pairs no loop confirmed, '
+                     f'{held["family_rejected"]} pairs against their families\' join and '
+                     f'{held["family_expired"]} left the window before a join')
     note = '; '.join(notes)
     exports = _write_exports(out, run, survey, refinement_s=refinement_s,
                              truncated=reader.truncated, note=note)
@@ -294,7 +300,7 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
             'refinement_s': round(refinement_s, 2),
             'densify': None if ds is None else ds.as_dict(),
             'flight_height_probe': None if probe is None else dataclasses.asdict(probe),
-            **exports}
+            'held_pairs': held, **exports}
 
 
 def main(args: list[str] | None = None) -> int:

@@ -309,6 +309,15 @@ class MatchConfig:
     # (m; a module is 1 m) is rejected as misaligned.
     chain_offsets: bool = True
     offset_tolerance_m: float = 0.4
+    # Two families of images (connected by accepted pairs; a chain breaks where an image, a
+    # strip-end turn, matched nothing) are joined only when this many images' pairs between
+    # them agree on how their offsets relate (offsets.merge_decision); the ties of those pairs
+    # are held until then and kept only when they agree with the decision. Until the join
+    # each image predicts its pairs with the other family from the raw priors, so the votes
+    # are independent draws of their relative error. 1: the first image with two agreeing
+    # pairs joins them (all its pairs share its prior: one bad prior put every later pair of
+    # a 1000-image utility survey's next strip one module off).
+    family_merge_votes: int = 3
     # Predict the later pairs from poses corrected by the offsets (True) or from the raw priors
     # (False: offsets only judge the pairs).
     offset_predictions: bool = True
@@ -356,6 +365,7 @@ class MatchConfig:
         check_range(self, 'relative_attitude_sigma_deg', 0.0, 30.0, low_open=True)
         check_range(self, 'refined_point_gate_px', 0.5, 100.0)
         check_range(self, 'offset_tolerance_m', 0.0, 100.0, low_open=True)
+        check_range(self, 'family_merge_votes', 1, 50)
         check_numbers(self, 'plane_sweep_heights_m', -50.0, 200.0, nonempty=False)
         check_range(self, 'surface_raised_min_m', 0.0)
         check_range(self, 'plane_sweep_pairs', 1, 20)

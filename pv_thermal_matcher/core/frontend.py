@@ -43,11 +43,13 @@ from .matching import (
 )
 from .neighbours import StripTracker, predicted_footprint, select_neighbours
 from .offsets import (
+    MergeVote,
     Offset,
     OffsetBook,
     consensus,
     corrected_pose,
     ground_shift_m,
+    merge_decision,
     tie_shift_m,
 )
 from .points import PointFeatures, detect_points
@@ -154,9 +156,26 @@ class Frontend:
         self._held: dict[tuple[int, int], tuple[_Ties, np.ndarray]] = {}
         self.held_pairs_confirmed = 0  # held turn pairs a later image's loop accepted
         self.held_pairs_expired = 0  # held turn pairs forgotten unconfirmed (their ties dropped)
+        # Pairs between two offset families, held until enough images vote on how the families
+        # relate (MatchConfig.family_merge_votes), oldest first.
+        self._votes: list[MergeVote] = []
+        self.family_pairs_confirmed = 0  # held pairs that agreed with their families' join
+        self.family_pairs_rejected = 0  # held pairs that disagreed (ties dropped)
+        self.family_pairs_expired = 0  # held pairs forgotten before a join (ties dropped)
         # The local surface (ENU up, m) the last image was matched on: above the ground passed
         # in when it was over a rooftop array (``_neighbour_surface``); None before the first.
         self.last_surface_m: float | None = None
+        # The last image's tie height (ENU up, m; ``_tie_height``), None without short-gap ties.
+        self.last_tie_height_m: float | None = None
+
+    def held_counts(self) -> dict[str, int]:
+        """What became of the held pairs so far: turn pairs (``turn_loop_closure``) and pairs
+        between offset families (``family_merge_votes``)."""
+        return {'turn_confirmed': self.held_pairs_confirmed,
+                'turn_expired': self.held_pairs_expired,
+                'family_confirmed': self.family_pairs_confirmed,
+                'family_rejected': self.family_pairs_rejected,
+                'family_expired': self.family_pairs_expired}
 
     def _ms(self, t0: float) -> float:
         return (self._clock() - t0) * 1e3
@@ -177,6 +196,13 @@ class Frontend:
         for key in [k for k in self._held if stamp_ns in k]:
             del self._held[key]
             self.held_pairs_expired += 1
+        for vote in list(self._votes):
+            kept = [] if vote.stamp_ns == stamp_ns else \
+                [p for p in vote.pairs if stamp_ns not in p[:2]]
+            self.family_pairs_expired += len(vote.pairs) - len(kept)
+            vote.pairs = kept
+            if vote.stamp_ns == stamp_ns:  # its evidence leaves with it
+                self._votes.remove(vote)
 
     def release(self) -> None:
         """Forget every window image (the survey is over: nothing more will be matched); the
@@ -227,6 +253,7 @@ class Frontend:
         """
         stats = FrameStats(stamp_ns=int(frame.stamp_ns))
         t_start = self._clock()
+        self.last_tie_height_m = None
         try:
             observations = self._process(frame, stats, float(ground_height_m),
                                          refined_poses or {})
@@ -345,9 +372,12 @@ class Frontend:
                 surface_m = own
         self.last_surface_m = surface_m
         pair_ties, held, edges = match.pair_ties, match.held, match.edges
+        joined: list = []  # held pairs between families that a join released
+        voted: set[int] = set()  # stored images whose pairs with this one wait for a join
         if chain:
             t0 = self._clock()
-            self._settle_offsets(new.stamp_ns, match.offset_b, match.measured, pair_ties, stats)
+            joined, voted = self._settle_offsets(new.stamp_ns, match.offset_b, match.measured,
+                                                 pair_ties, stats)
             stats.time_criteria_ms += self._ms(t0)
         if cfg.mode != 'sift_baseline' and cfg.criteria.use_coordinate_difference:
             t0 = self._clock()
@@ -359,10 +389,12 @@ class Frontend:
                                             ties.kinds):
                 observations.extend(self._tracks.link(old.stamp_ns, ka, tuple(ua), new.stamp_ns,
                                                       kb, tuple(ub), kind))
+        for a, b, ties in joined:
+            observations.extend(self._link_held(a, b, ties))
         if chain:
-            accepted = {old.stamp_ns for old, ties, _ in pair_ties if ties.keys_b}
+            accepted = {old.stamp_ns for old, ties, _ in pair_ties if ties.keys_b} | voted
             observations.extend(self._close_loops(new.stamp_ns, edges, accepted, held))
-        new.tie_height_m = self._tie_height(new, pair_ties)
+        new.tie_height_m = self.last_tie_height_m = self._tie_height(new, pair_ties)
         self._window[new.stamp_ns] = new
         self._evict()
         return observations
@@ -509,15 +541,20 @@ class Frontend:
         return Offset(agreed, offset_b.family, measured=True)
 
     def _settle_offsets(self, stamp_ns: int, offset_b: Offset, measured: list,
-                        pair_ties: list, stats: FrameStats) -> None:
+                        pair_ties: list, stats: FrameStats) -> tuple[list, set[int]]:
         """Reject the pairs whose offset disagrees with their family's consensus (misaligned
-        by a repetition), store the new image's offset and merge the families it ties."""
-        tol = self._config.matching.offset_tolerance_m
+        by a repetition), store the new image's offset and vote on (or, with
+        ``family_merge_votes`` 1, make) the joins of the families it ties.
+
+        Returns the held pairs (stored stamp, new stamp, ties) a join released, and the stored
+        images whose pairs with this one are held for a vote."""
+        mc = self._config.matching
+        tol, votes_min = mc.offset_tolerance_m, mc.family_merge_votes
         agreed: dict[int, np.ndarray] = {}
         for family in dict.fromkeys(f for _, f, _ in measured):
             rows = [(i, c) for i, f, c in measured if f == family]
             value, ok = consensus([c for _, c in rows], tol)
-            if sum(ok) >= 2 or family == offset_b.family:
+            if sum(ok) >= (1 if votes_min > 1 else 2) or family == offset_b.family:
                 agreed[family] = value
             for (i, _), good in zip(rows, ok):
                 if not good:
@@ -530,10 +567,56 @@ class Frontend:
             offset_b = Offset(agreed[offset_b.family], offset_b.family, measured=True)
         else:  # tied to no family: the root of a new one, its reference by definition
             offset_b = Offset(np.zeros(2), self._offsets.new_family(), measured=True)
-        for family, value in agreed.items():
-            if family != offset_b.family:
-                self._offsets.merge(offset_b.family, family, offset_b.en_m - value)
         self._offsets.set(stamp_ns, offset_b)
+        voted: set[int] = set()
+        for family, value in agreed.items():
+            if family == offset_b.family:
+                continue
+            if votes_min <= 1:
+                self._offsets.merge(offset_b.family, family, offset_b.en_m - value)
+                continue
+            pairs = []
+            for i, f, _ in measured:
+                old, ties, nstats = pair_ties[i]
+                if f == family and ties.keys_b:
+                    pairs.append((old.stamp_ns, stamp_ns, ties))
+                    voted.add(old.stamp_ns)
+                    pair_ties[i] = (old, ties.drop(), nstats)
+            self._votes.append(MergeVote(stamp_ns, family, offset_b.family,
+                                         offset_b.en_m - value, pairs))
+        return self._join_families(stats), voted
+
+    def _join_families(self, stats: FrameStats) -> list:
+        """Join every two families whose votes agree (offsets.merge_decision): re-express one
+        in the other's reference, release the held pairs of the agreeing votes and drop the
+        others' (counted). Returns the released pairs (stored stamp, new stamp, ties)."""
+        mc = self._config.matching
+        released: list = []
+        while True:
+            decided = None
+            for f1, f2 in dict.fromkeys((min(v.family_from, v.family_to),
+                                         max(v.family_from, v.family_to)) for v in self._votes):
+                mine = [v for v in self._votes if v.between(f1, f2) is not None]
+                result = merge_decision([v.between(f1, f2) for v in mine],
+                                        mc.offset_tolerance_m, mc.family_merge_votes)
+                if result is not None:
+                    decided = f1, f2, mine, result
+                    break
+            if decided is None:
+                return released
+            f1, f2, mine, (d, ok) = decided
+            self._offsets.merge(f2, f1, d)  # off_f2 = off_f1 + d
+            for vote, good in zip(mine, ok):
+                self._votes.remove(vote)
+                count = sum(len(ties.keys_b) for _, _, ties in vote.pairs)
+                if good:
+                    released.extend(vote.pairs)
+                    self.family_pairs_confirmed += len(vote.pairs)
+                else:
+                    self.family_pairs_rejected += len(vote.pairs)
+                    stats.rejected_coordinate_difference += count
+            for vote in self._votes:
+                vote.remap(f2, f1, d)
 
     def _pair(self, old: _Stored, new: _Stored, pose_a: CameraPose, pose_b: CameraPose,
               ground_height_m: float, surface_m: float, stats: FrameStats,
@@ -748,12 +831,18 @@ class Frontend:
                 continue
             del self._held[(a, b)]
             self.held_pairs_confirmed += 1
-            for ka, kb, ua, ub, kind in zip(ties.keys_a, ties.keys_b, ties.uv_a, ties.uv_b,
-                                            ties.kinds):
-                observations.extend(self._tracks.link_stored(a, ka, tuple(ua), b, kb,
-                                                             tuple(ub), kind))
+            observations.extend(self._link_held(a, b, ties))
         for a, ties, d in held:
             self._held[(a, stamp_ns)] = (ties, d)
+        return observations
+
+    def _link_held(self, a: int, b: int, ties: _Ties) -> list[TrackObservation]:
+        """The observations a held pair of two stored images adds once accepted."""
+        observations: list[TrackObservation] = []
+        for ka, kb, ua, ub, kind in zip(ties.keys_a, ties.keys_b, ties.uv_a, ties.uv_b,
+                                        ties.kinds):
+            observations.extend(self._tracks.link_stored(a, ka, tuple(ua), b, kb, tuple(ub),
+                                                         kind))
         return observations
 
     def _consistent_pairs(self, pair_ties: list, stats: FrameStats) -> list:

@@ -126,3 +126,57 @@ def consensus(candidates: list[np.ndarray], tolerance_m: float) -> tuple[np.ndar
     ref = np.median(c, axis=0) if len(c) >= 3 else c[0]
     ok = np.linalg.norm(c - ref, axis=1) <= tolerance_m
     return np.mean(c[ok], axis=0) if ok.any() else ref, ok.tolist()
+
+
+@dataclass
+class MergeVote:
+    """One image's measurement of how two offset families relate: ``off_to = off_from + d``
+    (east, north; m), with the ties of the pairs that measured it, held until the families
+    merge (``Frontend``). Pairs: (stored stamp, new stamp, ties)."""
+
+    stamp_ns: int
+    family_from: int
+    family_to: int
+    d_en_m: np.ndarray
+    pairs: list
+
+    def between(self, f1: int, f2: int) -> np.ndarray | None:
+        """d re-expressed as ``off_f2 = off_f1 + d``; None when the vote is about other
+        families."""
+        if (self.family_from, self.family_to) == (f1, f2):
+            return self.d_en_m
+        if (self.family_from, self.family_to) == (f2, f1):
+            return -self.d_en_m
+        return None
+
+    def remap(self, keep: int, other: int, delta_en_m: np.ndarray) -> None:
+        """Follow ``OffsetBook.merge(keep, other, delta)``: ``off_keep = off_other + delta``."""
+        if self.family_from == other:
+            self.family_from, self.d_en_m = keep, self.d_en_m - delta_en_m
+        if self.family_to == other:
+            self.family_to, self.d_en_m = keep, self.d_en_m + delta_en_m
+
+
+def merge_decision(votes: list[np.ndarray], tolerance_m: float,
+                   votes_min: int) -> tuple[np.ndarray, list[bool]] | None:
+    """The agreed relation of two families from several images' votes (K, 2), and which
+    votes agree with it; None while undecided.
+
+    Every image of a family predicts its pairs with the other family from the raw priors,
+    so each vote is an independent draw of the priors' relative error: one image's vote lands
+    on the neighbouring module as often as its prior is off by half a module, all of its pairs
+    with it (they share its prior). A relation is agreed when the largest group of votes
+    within ``tolerance_m`` of one of them has at least ``votes_min`` members and at least
+    twice as many as the votes outside it.
+    """
+    if not votes:
+        return None
+    v = np.asarray(votes, dtype=np.float64).reshape(-1, 2)
+    near = np.linalg.norm(v[:, None, :] - v[None, :, :], axis=2) <= tolerance_m
+    counts = near.sum(axis=1)
+    best = int(np.argmax(counts))  # the first of the largest groups (the earliest vote)
+    n = int(counts[best])
+    if n < votes_min or n < 2 * (len(v) - n):
+        return None
+    ok = near[best]
+    return np.mean(v[ok], axis=0), ok.tolist()

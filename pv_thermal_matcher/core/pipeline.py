@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
@@ -19,6 +20,7 @@ from .config import (
     DensifyConfig,
     FrontendConfig,
     SmootherConfig,
+    check_choice,
     check_numbers,
     check_range,
 )
@@ -57,6 +59,22 @@ class PipelineConfig:
     ground_height_percentile: float = 20.0
     ground_height_free_images: int = 5
     ground_height_max_step_m: float = 0.1
+    # Where each image's measurement of the ground comes from. ``raw_ties``: the frontend's tie
+    # height of the image (its short-gap pairs' ties intersected through the raw priors, the
+    # median weighted by the squared baseline) less ``frontend.matching.feature_height_m``,
+    # the median over the last ``ground_height_raw_images`` images matched on the ground (not
+    # a raised surface); each image's is off by its pairs' relative attitude error (+-1.5 m)
+    # but never drifts. ``smoother``: the ``ground_height_percentile`` of the incremental
+    # solution's recent tie-point heights (in the priors' datum). Measured on a 1000-image
+    # utility survey: the incremental solution's heights of one strip jumped between -27 and
+    # -46 m (and -450 m) around a ground at -39.7 m, the ground estimate ratcheted down to
+    # -46 m, and every prediction across the strips went one module off (95.1 % pair
+    # precision, 75 % across strips, over the first 400 images). With ``raw_ties`` the
+    # estimate waits for ``ground_height_free_images`` measurements before it moves (a single
+    # pair's tie height is metres off). With ``predict_from_refined_poses`` the ground lives
+    # in the solution's datum: ``smoother``.
+    ground_height_source: str = 'raw_ties'
+    ground_height_raw_images: int = 15
     # Predict matches from the raw GNSS/attitude priors (False) or from the smoother's current
     # poses of the window images (True). Priors: on a 298-image survey with 98-image strips the
     # incremental solution drifted along the strips, predictions from it locked onto whole-module
@@ -97,6 +115,8 @@ class PipelineConfig:
         check_range(self, 'ground_height_percentile', 0.0, 100.0)
         check_range(self, 'ground_height_free_images', 0, 1000000)
         check_range(self, 'ground_height_max_step_m', 0.0, 1000.0)
+        check_choice(self, 'ground_height_source', ('raw_ties', 'smoother'))
+        check_range(self, 'ground_height_raw_images', 1, 100000)
         check_numbers(self, 'flight_height_candidates_m', 1.0, 10000.0, nonempty=False)
         check_range(self, 'flight_height_probe_images', 0, 1000000)
         check_range(self, 'flight_height_probe_min_ties', 1, 1000000)
@@ -141,6 +161,7 @@ class Pipeline:
         self._stats: dict[int, FrameStats] = {}
         self._ground_height_m: float | None = None
         self._ground_updates = 0
+        self._raw_grounds: deque[float] = deque(maxlen=config.ground_height_raw_images)
         self._probe_grounds: list[float] = []  # grounds measured by probed pairs (ENU up, m)
         self._probe_frames: list[Frame] = []  # the frames so far while probing (a restart)
         self._probe_last = None  # the previous probed frame's features
@@ -263,6 +284,7 @@ class Pipeline:
         self.frontend = Frontend(self.config.frontend)
         self.smoother = self._new_smoother()
         self._ground_updates = 0
+        self._raw_grounds.clear()
         for f in frames:
             old = self._stats.pop(int(f.stamp_ns), None)
             self.errors -= bool(old is not None and old.error)
@@ -303,9 +325,23 @@ class Pipeline:
 
     def _update_ground_height(self) -> None:
         cfg = self.config
-        h = self.smoother.ground_height_m(prior_frame=not cfg.predict_from_refined_poses,
-                                          percentile=cfg.ground_height_percentile)
-        if h is None or self._ground_height_m is None:
+        if self._ground_height_m is None:
+            return
+        raised = self.frontend.last_surface_m is not None and \
+            self.frontend.last_surface_m > self._ground_height_m
+        if cfg.ground_height_source == 'raw_ties' and not cfg.predict_from_refined_poses:
+            tie_height = self.frontend.last_tie_height_m
+            if tie_height is not None and not raised:
+                self._raw_grounds.append(tie_height
+                                         - cfg.frontend.matching.feature_height_m)
+            # One image's measurement is metres off: the first wait for a few more.
+            enough = len(self._raw_grounds) >= max(1, min(cfg.ground_height_free_images,
+                                                          cfg.ground_height_raw_images))
+            h = float(np.median(self._raw_grounds)) if enough else None
+        else:
+            h = self.smoother.ground_height_m(prior_frame=not cfg.predict_from_refined_poses,
+                                              percentile=cfg.ground_height_percentile)
+        if h is None:
             return
         step = cfg.ground_height_update_weight * (h - self._ground_height_m)
         # Nothing stands below the ground: the first images may lower it freely, but raise it
@@ -314,8 +350,6 @@ class Pipeline:
         # starts over a roof otherwise lifted the ground to the roof, and the ground images
         # after it then intersected below that ground and were rejected (six images of the
         # dense 1000-image survey not aligned).
-        raised = self.frontend.last_surface_m is not None and \
-            self.frontend.last_surface_m > self._ground_height_m
         if raised:
             step = min(step, 0.0)
         if self._ground_updates >= cfg.ground_height_free_images:

@@ -238,3 +238,54 @@ def test_an_image_without_panels_takes_its_points_from_every_block(survey):
         assert stats.pv_blocks > 30 and stats.lines_detected < 3 * stats.pv_blocks
         found[lines_min] = stats.points_detected
     assert found[0.0] < 20 < found[3.0]  # measured: 0 and 1500 (max_points)
+
+
+def test_pairs_between_two_offset_families_wait_until_three_images_agree_on_the_join():
+    """Strip 1 (family A) and the images after a broken chain (family B) meet image by image.
+    Each new image's pair with A is held with its vote on how B's offsets relate to A's; the
+    fourth image makes three agreeing votes against one a module off: the families join, the
+    three agreeing pairs' ties enter the tracks and the dissenting one is dropped, counted."""
+    from types import SimpleNamespace
+
+    from pv_thermal_matcher.core.frontend import _Ties
+    from pv_thermal_matcher.core.offsets import Offset
+    from pv_thermal_matcher.core.types import FrameStats, NeighbourStats
+
+    frontend = Frontend()
+    book, tracks = frontend._offsets, frontend._tracks
+    fam_a, fam_b = book.new_family(), book.new_family()
+    book.set(1, Offset(np.zeros(2), fam_a, measured=True))
+    book.set(10, Offset(np.zeros(2), fam_b, measured=True))
+    tracks.add_image(1)
+    tracks.add_image(10)
+    d_true = np.array([0.3, -0.2])  # off_B = off_A + d
+    released, votes_seen = {}, []
+    for stamp, d_seen in ((11, d_true), (12, d_true + [1.02, 0.0]), (13, d_true + 0.05),
+                          (14, d_true - 0.05)):
+        tracks.add_image(stamp)
+        own = np.array([0.1 * stamp, 0.0])  # the image's offset in B's reference
+
+        def ties(key, stamp=stamp):
+            return _Ties([('p', key)], [('p', stamp)], np.zeros((1, 2)), np.ones((1, 2)),
+                         [TieKind.POINT])
+
+        pair_ties = [(SimpleNamespace(stamp_ns=10), ties(10), NeighbourStats(10, 0.8, True)),
+                     (SimpleNamespace(stamp_ns=1), ties(1), NeighbourStats(1, 0.5, True))]
+        measured = [(0, fam_b, own), (1, fam_a, own - d_seen)]
+        joined, voted = frontend._settle_offsets(
+            stamp, Offset(own, fam_b, measured=True), measured, pair_ties, FrameStats(stamp))
+        assert voted == {1} and not pair_ties[1][1].keys_b  # held, not linked now
+        released[stamp] = joined
+        votes_seen.append(len(frontend._votes))
+        for a, b, t in joined:
+            frontend._link_held(a, b, t)
+    assert votes_seen == [1, 2, 3, 0]
+    assert [len(released[s]) for s in (11, 12, 13, 14)] == [0, 0, 0, 3]
+    assert frontend.held_counts()['family_confirmed'] == 3
+    assert frontend.held_counts()['family_rejected'] == 1
+    assert book.get(1).family == book.get(14).family
+    np.testing.assert_allclose(book.get(1).en_m, d_true, atol=0.03)  # now in B's reference
+    track = tracks.track_of(1, ('p', 1))
+    assert track is not None
+    assert all(tracks.track_of(s, ('p', s)) == track for s in (11, 13, 14))
+    assert tracks.track_of(12, ('p', 12)) is None

@@ -15,11 +15,13 @@ from pv_thermal_matcher.core.geometry import (
 )
 from pv_thermal_matcher.core.matching import predicted_mapping
 from pv_thermal_matcher.core.offsets import (
+    MergeVote,
     Offset,
     OffsetBook,
     consensus,
     corrected_pose,
     ground_shift_m,
+    merge_decision,
     tie_shift_m,
 )
 from pv_thermal_matcher.sim.flight import FlightConfig
@@ -127,3 +129,30 @@ def test_frontend_offsets_follow_the_true_prior_errors():
               for i in members]
     assert np.median(errors) < 0.25
     assert max(errors) < 0.5
+
+
+def test_two_families_join_only_when_several_images_agree_on_how_they_relate():
+    right, module_off = np.array([0.30, -0.10]), np.array([1.32, -0.10])
+    # One image (or two) is no decision: each vote carries one image's prior error.
+    assert merge_decision([module_off], 0.4, 3) is None
+    assert merge_decision([right, right + 0.05], 0.4, 3) is None
+    # Three agreeing images decide; a dissenting fourth is outvoted and named.
+    value, ok = merge_decision([module_off, right, right + 0.05, right - 0.05], 0.4, 3)
+    assert ok == [False, True, True, True]
+    np.testing.assert_allclose(value, right)
+    # Three against two is no majority yet (twice as many are needed).
+    assert merge_decision([right] * 3 + [module_off] * 2, 0.4, 3) is None
+    assert merge_decision([module_off], 0.4, 1)[1] == [True]
+
+
+def test_a_vote_follows_the_merges_of_its_families():
+    # off_f1 = off_f0 + d (vote); then family f2 is merged into f1: off_f1 = off_f2 + delta.
+    vote = MergeVote(7, family_from=0, family_to=2, d_en_m=np.array([1.0, 0.0]), pairs=[])
+    np.testing.assert_allclose(vote.between(2, 0), [-1.0, 0.0])
+    assert vote.between(0, 1) is None
+    vote.remap(keep=1, other=2, delta_en_m=np.array([0.5, 0.5]))
+    # off_f2 = off_f0 + (1, 0) and off_f1 = off_f2 + (0.5, 0.5): off_f1 = off_f0 + (1.5, 0.5).
+    assert (vote.family_from, vote.family_to) == (0, 1)
+    np.testing.assert_allclose(vote.between(0, 1), [1.5, 0.5])
+    vote.remap(keep=1, other=0, delta_en_m=np.array([1.5, 0.5]))
+    np.testing.assert_allclose(vote.between(1, 1), [0.0, 0.0])

@@ -219,3 +219,29 @@ def test_a_blank_image_while_probing_is_no_measurement_and_no_error(frames):
     assert pipe.errors == 0 and results[1].stats.tie_observations == 0
     assert all(r.stamp_ns == f.stamp_ns for r, f in zip(results, (frames[0], blank, *frames[2:4]),
                                                         strict=True))
+
+
+def test_the_ground_estimate_follows_the_raw_tie_heights_not_the_incremental_solution():
+    """Each image's short-gap ties intersected through the raw priors measure the ground to a
+    metre or so without drifting; their running median (less the features' nominal height)
+    keeps the estimate within a metre of the true ground (in the priors' datum) and steady
+    along a strip, whatever the incremental solution's heights do. Measured: +0.57 m at the
+    end (the utility tables' edges stand higher than the nominal 1 m), steady over the last
+    five images."""
+    sv = simulate(SurveyConfig(layout='utility', seed=4, flight=FlightConfig(
+        strips=1, images_per_strip=14, turn_images=0)))
+    datum = float(np.mean([sv.prior(i).pose.position_enu_m[2] - p.position_enu_m[2]
+                           for i, p in enumerate(sv.true_poses)]))
+    truth = sv.mean_ground_height_m + datum
+    pipe = Pipeline()
+    errors, measured = [], 0
+    for i in range(len(sv)):
+        pipe.process(sv.frame(i).as_frame())
+        errors.append(pipe.ground_height_m - truth)
+        measured += pipe.frontend.last_tie_height_m is not None
+    assert measured >= len(sv) - 2
+    assert max(abs(e) for e in errors) < 1.0, errors
+    assert max(errors[-5:]) - min(errors[-5:]) < 0.15, errors
+    assert len(pipe._raw_grounds) == min(measured, PipelineConfig().ground_height_raw_images)
+    with pytest.raises(ConfigError, match='ground_height_source'):
+        PipelineConfig(ground_height_source='median')
