@@ -180,5 +180,9 @@ def test_the_second_pass_reads_the_bag_again_and_links_the_pairs_the_window_miss
     # The bag read again gives the same features: the ties find the first pass's tracks.
     assert d['merged'] + d['extended'] > 0
     assert result['aligned'] == result['images'] == 14
+    held = result['held_pairs']  # what became of the held turn and family pairs
+    assert set(held) == {'turn_confirmed', 'turn_expired', 'family_confirmed',
+                         'family_rejected', 'family_expired'}
+    assert all(isinstance(n, int) and n >= 0 for n in held.values())
     summary = json.loads((out / 'summary.json').read_text())
     assert 'second pass' in summary['note']
