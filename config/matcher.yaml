@@ -110,7 +110,7 @@ matcher_node:
     # frontend.matching.offset_tolerance_m (float; see PipelineConfig)
     frontend.matching.offset_tolerance_m: 0.4
     # frontend.matching.family_merge_votes (int; see PipelineConfig)
-    frontend.matching.family_merge_votes: 3
+    frontend.matching.family_merge_votes: 1
     # frontend.matching.offset_predictions (bool; see PipelineConfig)
     frontend.matching.offset_predictions: true
     # frontend.matching.offset_at_ties (bool; see PipelineConfig)

@@ -315,9 +315,15 @@ class MatchConfig:
     # are held until then and kept only when they agree with the decision. Until the join
     # each image predicts its pairs with the other family from the raw priors, so the votes
     # are independent draws of their relative error. 1: the first image with two agreeing
-    # pairs joins them (all its pairs share its prior: one bad prior put every later pair of
-    # a 1000-image utility survey's next strip one module off).
-    family_merge_votes: int = 3
+    # pairs joins them (all its pairs share its prior). Measured (session 17): with the ground
+    # from the incremental solution, 3 votes lifted the first 400 images of a 1000-image
+    # utility survey from 95.1 to 97.2 % pair precision (one bad prior had put the next
+    # strip one module off); with the ground from the raw tie heights 1 and 3 are equal on
+    # the first 400 images of both 1000-image surveys, and end to end 1 was as good or
+    # better (dense 993 vs 987 aligned, 0.163 vs 0.240 m; utility 1000 vs 998, 0.360 vs
+    # 0.363 m; held pairs skip the cross-pair contradiction check, a likely reason, not
+    # traced). Hence 1.
+    family_merge_votes: int = 1
     # Predict the later pairs from poses corrected by the offsets (True) or from the raw priors
     # (False: offsets only judge the pairs).
     offset_predictions: bool = True

@@ -245,13 +245,16 @@ def test_pairs_between_two_offset_families_wait_until_three_images_agree_on_the_
     Each new image's pair with A is held with its vote on how B's offsets relate to A's; the
     fourth image makes three agreeing votes against one a module off: the families join, the
     three agreeing pairs' ties enter the tracks and the dissenting one is dropped, counted."""
+    import dataclasses
     from types import SimpleNamespace
 
     from pv_thermal_matcher.core.frontend import _Ties
     from pv_thermal_matcher.core.offsets import Offset
     from pv_thermal_matcher.core.types import FrameStats, NeighbourStats
 
-    frontend = Frontend()
+    base = FrontendConfig()
+    frontend = Frontend(dataclasses.replace(base, matching=dataclasses.replace(
+        base.matching, family_merge_votes=3)))
     book, tracks = frontend._offsets, frontend._tracks
     fam_a, fam_b = book.new_family(), book.new_family()
     book.set(1, Offset(np.zeros(2), fam_a, measured=True))
