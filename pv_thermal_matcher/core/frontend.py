@@ -198,7 +198,7 @@ class Frontend:
             self.held_pairs_expired += 1
         for vote in list(self._votes):
             kept = [] if vote.stamp_ns == stamp_ns else \
-                [p for p in vote.pairs if stamp_ns not in p[:2]]
+                [p for p in vote.pairs if p[0] != stamp_ns]
             self.family_pairs_expired += len(vote.pairs) - len(kept)
             vote.pairs = kept
             if vote.stamp_ns == stamp_ns:  # its evidence leaves with it
@@ -579,7 +579,7 @@ class Frontend:
             for i, f, _ in measured:
                 old, ties, nstats = pair_ties[i]
                 if f == family and ties.keys_b:
-                    pairs.append((old.stamp_ns, stamp_ns, ties))
+                    pairs.append((old.stamp_ns, ties))
                     voted.add(old.stamp_ns)
                     pair_ties[i] = (old, ties.drop(), nstats)
             self._votes.append(MergeVote(stamp_ns, family, offset_b.family,
@@ -608,9 +608,9 @@ class Frontend:
             self._offsets.merge(f2, f1, d)  # off_f2 = off_f1 + d
             for vote, good in zip(mine, ok):
                 self._votes.remove(vote)
-                count = sum(len(ties.keys_b) for _, _, ties in vote.pairs)
+                count = sum(len(ties.keys_b) for _, ties in vote.pairs)
                 if good:
-                    released.extend(vote.pairs)
+                    released.extend((a, vote.stamp_ns, ties) for a, ties in vote.pairs)
                     self.family_pairs_confirmed += len(vote.pairs)
                 else:
                     self.family_pairs_rejected += len(vote.pairs)

@@ -132,7 +132,7 @@ def consensus(candidates: list[np.ndarray], tolerance_m: float) -> tuple[np.ndar
 class MergeVote:
     """One image's measurement of how two offset families relate: ``off_to = off_from + d``
     (east, north; m), with the ties of the pairs that measured it, held until the families
-    merge (``Frontend``). Pairs: (stored stamp, new stamp, ties)."""
+    merge (``Frontend``). Pairs: (stored stamp, ties) of the image ``stamp_ns``."""
 
     stamp_ns: int
     family_from: int
