@@ -202,7 +202,8 @@ def test_a_held_turn_pair_is_accepted_when_a_later_image_closes_the_loop():
                                           ('align_rotations_deg', ()),
                                           ('chain_offsets', 1),
                                           ('turn_loop_closure', 'no'),
-                                          ('offset_predictions', 'yes')])
+                                          ('offset_predictions', 'yes'),
+                                          ('family_merge_votes', 0)])
 def test_matching_config_names_a_bad_sweep_or_offset_field(field, value):
     from pv_thermal_matcher.core.config import ConfigError, MatchConfig
     with pytest.raises(ConfigError, match=f'MatchConfig.{field}'):

@@ -245,3 +245,5 @@ def test_the_ground_estimate_follows_the_raw_tie_heights_not_the_incremental_sol
     assert len(pipe._raw_grounds) == min(measured, PipelineConfig().ground_height_raw_images)
     with pytest.raises(ConfigError, match='ground_height_source'):
         PipelineConfig(ground_height_source='median')
+    with pytest.raises(ConfigError, match='ground_height_raw_images'):
+        PipelineConfig(ground_height_raw_images=0)
