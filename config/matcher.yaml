@@ -253,6 +253,8 @@ matcher_node:
     densify.enabled: true
     # a block straying more from the GNSS: no pass
     densify.block_gnss_deviation_max_m: 0.5
+    # 'horizontal' or '3d'
+    densify.block_gnss_deviation_axes: 'horizontal'
     # densify.detach_runs (bool; see PipelineConfig)
     densify.detach_runs: true
     # running median, images each way (flight order)
@@ -301,6 +303,10 @@ matcher_node:
     densify.consensus_images: 5
     # a pair off its neighbours' median by more: dropped
     densify.consensus_tolerance_m: 0.4
+    # the wider neighbourhood (images each way, both sides)
+    densify.consensus_wide_images: 30
+    # a pair off its median by more: dropped
+    densify.consensus_wide_tolerance_m: 0.5
     # ties on tracks higher above the ground: skipped
     densify.raised_above_ground_m: 3.0
     # grid cell of the local ground (m)

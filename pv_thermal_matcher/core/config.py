@@ -695,6 +695,13 @@ class DensifyConfig:
     # 1000-image dense and utility surveys (the pass improved both), 0.94 m on the 3758-image
     # survey, where it cut pair precision from 97.4 to 91.2 % (cameras the same).
     block_gnss_deviation_max_m: float = 0.5  # a block straying more from the GNSS: no pass
+    # The axes that deviation is judged on: 'horizontal' (east/north) or '3d'. The pass
+    # resolves the rows' horizontal repetition; a block bent in height mis-scales a prediction
+    # by (off-nadir tangent) x (height error) only, and the GNSS's height is the loosest
+    # (3 m per fix here): the 1000-image utility survey's first block stood 1.4-1.7 m off in
+    # height over two stretches (Z 0.68 m RMS, east/north 0.24/0.39 m) and its pass, let run,
+    # made no wrong pair there (its wrong pairs sat where the block was off sideways).
+    block_gnss_deviation_axes: str = 'horizontal'  # 'horizontal' or '3d'
     # Detached runs, first: the first pass can align a run of images one module off against
     # everything around it (the run's own ties right, all its ties with the block wrong: on
     # the 1000-image utility survey 16 consecutive images, 2.9 % of all pairs). The block then
@@ -777,6 +784,11 @@ class DensifyConfig:
     # many images in flight order): the block's error is smooth, a repetition is a module.
     consensus_images: int = 5  # neighbourhood of a pair, images each way on both sides
     consensus_tolerance_m: float = 0.4  # a pair off its neighbours' median by more: dropped
+    # ... and against the pairs of a wider neighbourhood: a stretch of several pairs aligned
+    # one module off agrees with itself but not with the strips' pairs around it (the GNSS
+    # wanders by ~0.1 m over 30 s here, the block with it; a module is 1 m). 0: off.
+    consensus_wide_images: int = 30  # the wider neighbourhood (images each way, both sides)
+    consensus_wide_tolerance_m: float = 0.5  # a pair off its median by more: dropped
     # Rooftop arrays: a cross-strip pair's plane cannot predict both the roof and the ground
     # (metres of parallax over the strip spacing), and the surface it misses matches one
     # module off. Ties on tracks higher than this above the pair's ground are not linked
@@ -793,6 +805,7 @@ class DensifyConfig:
     def __post_init__(self) -> None:
         check_bool(self, 'enabled')
         check_range(self, 'block_gnss_deviation_max_m', 0.0, 1000.0, low_open=True)
+        check_choice(self, 'block_gnss_deviation_axes', ('horizontal', '3d'))
         check_bool(self, 'detach_runs', 'match_unaligned', 'split_pairs', 'unaligned_when_gated')
         check_range(self, 'unaligned_points_per_megapixel', 0.0, 1e6)
         check_range(self, 'detach_window_images', 1, 10**6)
@@ -814,6 +827,8 @@ class DensifyConfig:
         check_range(self, 'tie_deviation_max_m', 0.0, 100.0, low_open=True)
         check_range(self, 'consensus_images', 0, 10**6)
         check_range(self, 'consensus_tolerance_m', 0.0, 100.0, low_open=True)
+        check_range(self, 'consensus_wide_images', 0, 10**6)
+        check_range(self, 'consensus_wide_tolerance_m', 0.0, 100.0, low_open=True)
         check_range(self, 'raised_above_ground_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'ground_cell_m', 0.0, 10000.0, low_open=True)
         check_range(self, 'min_ties', 1, 10**6)

@@ -17,8 +17,8 @@ inside one module. This pass:
    (``Smoother.detach``) and the run moved back onto the GNSS; the caller refines again even
    when nothing is linked below. The detector is local (a running median), so it runs on any
    block; the matching below runs only when the block then follows the GNSS track
-   (``block_gnss_deviation_max_m``): a block bent or broken by a metre predicts no better
-   than the repetition it must resolve;
+   (``block_gnss_deviation_max_m``, east/north by default): a block bent or broken sideways
+   by a metre predicts no better than the repetition it must resolve;
 1. plans the pairs: aligned images whose footprints (refined poses, each image's own tie
    height) overlap by delta_3 and that share at most ``shared_tracks_max`` tracks (not matched
    before), best overlap first, at most ``pairs_per_image_max`` new pairs per image;
@@ -27,8 +27,9 @@ inside one module. This pass:
    through the front end's own pair matcher and criteria (``Frontend.match_stored``);
 3. drops a pair with fewer than ``min_ties`` ties, and one whose two sides the block puts
    apart by a different amount than around it (``consensus_images``,
-   ``consensus_tolerance_m``: the block's error between two strips is smooth along them, a
-   pair aligned one module off differs by the module);
+   ``consensus_tolerance_m``, and over ``consensus_wide_images``: the block's error between
+   two strips is smooth along them, a pair or a stretch of pairs aligned one module off
+   differs by the module);
 4. links the rest into the tracks (``Smoother.link_pair``: extend, merge, or start tracks),
    checked against the block: a pair whose two sides the block puts more than
    ``shift_max_m`` apart (median) is aligned on a repetition and not linked, a tie off that
@@ -231,12 +232,20 @@ def split_disagreeing(smoother: Smoother, config: DensifyConfig, stats: DensifyS
 
 
 def deviation_after_cut(smoother: Smoother, config: DensifyConfig) -> float:
-    """The block's deviation from the GNSS track (``Smoother.gnss_deviation_rms_m``) as it
-    will be once the detached runs are moved back onto the GNSS (:func:`detached_runs`): what
-    the pass's gate judges. Computed before anything else changes the block."""
+    """The block's deviation from the GNSS track (``Smoother.gnss_deviation_rms_m`` on
+    ``block_gnss_deviation_axes``) as it will be once the detached runs are moved back onto the
+    GNSS (:func:`detached_runs`): what the pass's gate judges. Computed before anything else
+    changes the block."""
     runs = detached_runs(smoother, config) if config.detach_runs else []
+    return _gate_deviation_m(smoother, config,
+                             {s: p.position_enu_m for run in runs for s, p in run.items()})
+
+
+def _gate_deviation_m(smoother: Smoother, config: DensifyConfig,
+                      moved_m: Mapping[int, np.ndarray] | None = None) -> float:
+    """The block's deviation from the GNSS on the gate's axes."""
     return smoother.gnss_deviation_rms_m(
-        {s: p.position_enu_m for run in runs for s, p in run.items()})
+        moved_m, horizontal=config.block_gnss_deviation_axes == 'horizontal')
 
 
 def _block_offsets(smoother: Smoother) -> tuple[list, np.ndarray]:
@@ -391,7 +400,7 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     # GNSS, when the caller made one: :func:`deviation_after_cut`): a block that had to be
     # pulled back onto the GNSS predicted pairs a row off (3758-image survey, gated on the
     # split block: pair precision 99.1 -> 86.0 %).
-    deviation = smoother.gnss_deviation_rms_m() if deviation_m is None else deviation_m
+    deviation = _gate_deviation_m(smoother, config) if deviation_m is None else deviation_m
     gated = deviation > config.block_gnss_deviation_max_m
     if gated:
         stats.skipped = (f'the refined block strays {deviation:.2f} m from the GNSS track '
@@ -570,24 +579,27 @@ def _agree_with_neighbours(matched: list[_Matched], order: Mapping[int, int],
                            config: DensifyConfig) -> list[bool]:
     """Per pair: does the block's difference between its two images agree, within
     ``consensus_tolerance_m``, with the median of the pairs around it (both images within
-    ``consensus_images`` of its own in flight order)? The block's error between two strips is
-    smooth along them; a pair aligned one module off stands out by the module. A pair with
+    ``consensus_images`` of its own in flight order), and within ``consensus_wide_tolerance_m``
+    with the median of those within ``consensus_wide_images``? The block's error between two
+    strips is smooth along them; a pair aligned one module off stands out by the module, and a
+    stretch of such pairs (which agree with each other) against the wider strip. A pair with
     fewer than two such neighbours is judged by ``shift_max_m`` alone (in link_pair)."""
     ia = np.array([order[m.stamp_a] for m in matched], dtype=np.int64)
     ib = np.array([order[m.stamp_b] for m in matched], dtype=np.int64)
     known = np.array([m.difference_m is not None for m in matched], dtype=bool)
     diff = np.array([np.zeros(3) if m.difference_m is None else m.difference_m
                      for m in matched]).reshape(-1, 3)
-    w = config.consensus_images
-    out = []
-    for p in range(len(matched)):
+    def agrees(p: int, w: int, tolerance_m: float) -> bool:
         near = known & (np.abs(ia - ia[p]) <= w) & (np.abs(ib - ib[p]) <= w)
         if not known[p] or near.sum() < 3:
-            out.append(True)
-            continue
+            return True
         centre = np.median(diff[near], axis=0)
-        out.append(float(np.linalg.norm(diff[p] - centre)) <= config.consensus_tolerance_m)
-    return out
+        return float(np.linalg.norm(diff[p] - centre)) <= tolerance_m
+
+    wide = config.consensus_wide_images
+    return [agrees(p, config.consensus_images, config.consensus_tolerance_m)
+            and (wide == 0 or agrees(p, wide, config.consensus_wide_tolerance_m))
+            for p in range(len(matched))]
 
 
 def _link(smoother: Smoother, m: _Matched, config: DensifyConfig, stats: DensifyStats) -> None:

@@ -971,14 +971,18 @@ class Smoother:
         up.time_ms = (time.perf_counter() - t0) * 1e3
         return up
 
-    def gnss_deviation_rms_m(self, moved_m: Mapping[int, np.ndarray] | None = None) -> float:
+    def gnss_deviation_rms_m(self, moved_m: Mapping[int, np.ndarray] | None = None, *,
+                             horizontal: bool = False) -> float:
         """Largest per-axis RMS of (estimate - GNSS) over the aligned images after removing the
         median offset (the offset is invisible to tie points; the rest should be the GNSS's
         wander and noise). 0 without aligned images. ``moved_m``: positions (ENU m) to count
-        instead of the estimates of these images (stamps)."""
+        instead of the estimates of these images (stamps); ``horizontal``: east and north
+        only."""
         moved_m = moved_m or {}
         d = np.array([moved_m.get(c.stamp_ns, c.pose.translation()) - c.prior.pose.position_enu_m
                       for c in self._cams if c.aligned]).reshape(-1, 3)
+        if horizontal:
+            d = d[:, :2]
         if not len(d):
             return 0.0
         d -= np.median(d, axis=0)

@@ -386,6 +386,27 @@ def test_the_pass_is_gated_on_the_block_the_first_pass_left(long_strips_survey):
     assert now.skipped == ''  # (every pair is tied already: nothing planned)
 
 
+def test_the_gate_judges_east_and_north_unless_told_3d(long_strips_survey):
+    # A block bent in height (every third image 2 m up) mis-scales a prediction only; the
+    # default gate does not see it, the '3d' one does.
+    sm, frontend = _rowed_strips_block(long_strips_survey, 0.0), Frontend(FrontendConfig())
+    cams = [c for c in sm.camera_estimates() if c.aligned]
+    raised = {c.stamp_ns: CameraPose(c.pose.position_enu_m + np.array([0.0, 0.0, 2.0]),
+                                     c.pose.enu_from_optical) for c in cams[::3]}
+    moved = {s: p.position_enu_m for s, p in raised.items()}
+    level = sm.gnss_deviation_rms_m(horizontal=True)
+    assert level < 0.5
+    assert sm.gnss_deviation_rms_m(moved, horizontal=True) == pytest.approx(level, abs=1e-9)
+    assert sm.gnss_deviation_rms_m(moved) > 0.9
+    sm.detach(raised)
+    kwargs = dict(turns={}, overlap_min=0.5, ground_height_m=0.0)
+    assert densify(sm, frontend, [], DensifyConfig(), **kwargs).skipped == ''
+    told = densify(sm, frontend, [], DensifyConfig(block_gnss_deviation_axes='3d'), **kwargs)
+    assert told.skipped.startswith('the refined block strays'), told.skipped
+    with pytest.raises(ConfigError, match='block_gnss_deviation_axes'):
+        DensifyConfig(block_gnss_deviation_axes='up')
+
+
 def test_split_pairs_groups_each_track_without_a_split_pair_inside():
     from pv_thermal_matcher.core.smoother import _conflict_free_groups as groups
     # Cameras 0, 1 (one strip) and 5, 6 (the other); 0-5, 0-6, 1-5, 1-6 split.
@@ -446,6 +467,21 @@ def test_a_predicted_turn_image_needs_two_pairs_that_put_it_in_one_place():
                                _pair(5, 6, None)], {5, 7}, config) == {5, 7}
 
 
+def test_a_stretch_of_pairs_a_module_off_stands_out_against_the_wider_strip():
+    # Two strips flown in opposite directions, a pair per image (a, 199 - a); the block's
+    # difference wanders slowly (0.1 m over the strip) and a stretch of 8 pairs is a module
+    # (1.02 m) off: they agree with each other within 5 images, not with the 30 around.
+    from pv_thermal_matcher.core.densify import _agree_with_neighbours
+    stretch = range(40, 48)
+    matched = [_pair(a, 199 - a, [0.1 * a / 80 + (1.02 if a in stretch else 0.0), 0.0, 0.0])
+               for a in range(80)]
+    order = {i: i for i in range(200)}
+    near_only = _agree_with_neighbours(matched, order, DensifyConfig(consensus_wide_images=0))
+    assert all(near_only[a] for a in range(42, 46))  # the stretch's middle agrees with itself
+    agree = _agree_with_neighbours(matched, order, DensifyConfig())
+    assert [a for a in range(80) if not agree[a]] == list(stretch)
+
+
 @pytest.mark.parametrize(('field', 'value'), [('detach_window_images', 0),
                                               ('detach_deviation_min_m', 0.0),
                                               ('detach_step_min_m', -1.0),
@@ -454,7 +490,9 @@ def test_a_predicted_turn_image_needs_two_pairs_that_put_it_in_one_place():
                                               ('detach_rounds_without_pass', 101),
                                               ('split_pair_min_m', 0.0),
                                               ('split_pair_factor', -1.0),
-                                              ('split_pairs', 'no')])
+                                              ('split_pairs', 'no'),
+                                              ('consensus_wide_images', -1),
+                                              ('consensus_wide_tolerance_m', 0.0)])
 def test_detach_settings_out_of_range_name_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         DensifyConfig(**{field: value})
