@@ -476,6 +476,14 @@ class SyncConfig:
     position_sigma_m: float = 2.0  # one-sigma east/north when the covariance is unknown or unused
     position_sigma_up_m: float = 3.0  # one-sigma up when the covariance is unknown or unused
     attitude_sigma_deg: float = 1.0  # one-sigma of the attitude prior (~0.3-1 deg gimbal IMU)
+    # The attitude at an image: a local quadratic fit (Savitzky-Golay) of the attitude samples
+    # within this of its stamp, on the rotation from the slerp of the two samples around it;
+    # 0 (or fewer than 2 samples on a side): that slerp. A quadratic keeps a turn's steady
+    # angular acceleration; the fit averages the sensor's sample-to-sample noise, which the
+    # relative attitude of two images carries twice (measured on the 1000-image utility bag's
+    # 20 Hz stream, consecutive images' roll/pitch error difference 0.35 -> 0.18 deg RMS, yaw
+    # 0.35 -> 0.32 deg; a linear fit over 0.15 s: 0.17 deg but yaw 0.37 deg at the turns).
+    attitude_fit_half_window_s: float = 0.3
     origin_mode: str = 'first_fix'  # ENU origin: the first accepted fix, or the fields below
     origin_latitude_deg: float = 0.0  # used when origin_mode == 'configured'
     origin_longitude_deg: float = 0.0
@@ -490,6 +498,7 @@ class SyncConfig:
     def __post_init__(self) -> None:
         check_range(self, 'gnss_tolerance_s', 0.0, 60.0, low_open=True)
         check_range(self, 'attitude_tolerance_s', 0.0, 60.0, low_open=True)
+        check_range(self, 'attitude_fit_half_window_s', 0.0, 5.0)
         check_range(self, 'max_wait_s', 0.0, 600.0)
         check_range(self, 'max_pending_images', 1, 1000)
         check_range(self, 'position_sigma_m', 0.0, 1000.0, low_open=True)

@@ -287,6 +287,22 @@ def axis_angle_matrix(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     return np.eye(3) + math.sin(angle_rad) * k + (1 - math.cos(angle_rad)) * (k @ k)
 
 
+
+def rotation_vector(r: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) of a rotation matrix (axis times angle, rad; angles below pi)."""
+    r = np.asarray(r, dtype=np.float64)
+    v = 0.5 * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    sin = float(np.linalg.norm(v))
+    angle = math.atan2(sin, 0.5 * (np.trace(r) - 1.0))
+    return v * (angle / sin) if sin > 1e-12 else v
+
+
+def rotation_from_vector(v: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of a rotation vector (axis times angle, rad)."""
+    v = np.asarray(v, dtype=np.float64)
+    angle = float(np.linalg.norm(v))
+    return axis_angle_matrix(v, angle) if angle > 1e-12 else np.eye(3)
+
 # Optical axes (x right, y down, z forward) expressed in a forward-right-down body frame.
 _FRD_FROM_OPTICAL = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 # NED -> ENU swaps north/east and flips down.

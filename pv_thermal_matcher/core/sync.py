@@ -8,11 +8,15 @@ Rules (all times are header stamps, integer nanoseconds):
 
 * Positions are converted to the local ENU frame of an origin the assembler owns (the first
   accepted fix, or the configured one) and interpolated linearly to the image stamp; attitudes are
-  interpolated by slerp. Both bracketing samples must lie within the stream's tolerance of the
-  image stamp (a sample exactly at the stamp brackets it on both sides).
+  interpolated by slerp, then fitted: a local quadratic in time of the samples within
+  ``attitude_fit_half_window_s`` of the stamp (rotation vectors from the slerp), whose value at
+  the stamp is the prior (at least 2 samples each side, else the slerp). Both bracketing samples
+  must lie within the stream's tolerance of the image stamp (a sample exactly at the stamp
+  brackets it on both sides).
 * An image whose bracketing sample has not arrived yet waits in a bounded buffer. It is dropped
   when the newest stamp seen on any stream is ``max_wait_s`` past it, when the buffer overflows
-  (oldest first), or at :meth:`FrameAssembler.flush`.
+  (oldest first), or at :meth:`FrameAssembler.flush`. A bracketed image waits for the rest of its
+  fit window the same way, but is then assembled from the samples it has, never dropped.
 * Images, fixes and attitudes whose stamps do not increase are dropped (out of order or
   duplicate). Every drop is counted by reason in :attr:`FrameAssembler.drops` and recorded in
   :meth:`FrameAssembler.pop_drop_events` for throttled warnings.
@@ -34,6 +38,8 @@ from .geometry import (
     EnuFrame,
     matrix_from_quaternion_xyzw,
     quaternion_xyzw_from_matrix,
+    rotation_from_vector,
+    rotation_vector,
 )
 from .types import IMAGE_ENCODINGS, Attitude, Frame, GnssFix, PosePrior
 
@@ -137,6 +143,7 @@ class FrameAssembler:
         self._last_image_ns: int | None = None
         self._newest_ns: int | None = None
         self._max_wait_ns = int(round(c.max_wait_s * _NS_PER_S))
+        self._fit_ns = int(round(c.attitude_fit_half_window_s * _NS_PER_S))
         self.drops: collections.Counter[str] = collections.Counter()
         self._events: collections.deque[DropEvent] = collections.deque(maxlen=_MAX_DROP_EVENTS)
         self.images_in = 0
@@ -237,6 +244,11 @@ class FrameAssembler:
         frames = self._drain()
         while self._pending:
             old = self._pending.popleft()
+            if self._bracketed(old.stamp_ns):  # only its fit window is short
+                frame = self._assemble(old)
+                if frame is not None:
+                    frames.append(frame)
+                continue
             self.count_drop(old.stamp_ns, self._missing_reason(old.stamp_ns), 'end of stream')
         return frames
 
@@ -252,6 +264,24 @@ class FrameAssembler:
             return False
         self._advance_clock(stamp_ns)
         return True
+
+    def _fitted_attitude(self, stamp_ns: int, slerped: np.ndarray) -> np.ndarray:
+        """The attitude (optical -> ENU) at ``stamp_ns``: a quadratic in time fitted to the
+        samples within the fit window, as rotation vectors from ``slerped`` (the slerp of the
+        two around the stamp), evaluated at the stamp; ``slerped`` itself when the window is
+        off or holds fewer than 2 samples on a side."""
+        stamps = self._attitudes.stamps
+        lo = bisect.bisect_left(stamps, stamp_ns - self._fit_ns)
+        hi = bisect.bisect_right(stamps, stamp_ns + self._fit_ns)
+        mid = bisect.bisect_left(stamps, stamp_ns)
+        if self._fit_ns <= 0 or mid - lo < 2 or hi - mid < 2:
+            return slerped
+        dt = (np.array(stamps[lo:hi], dtype=np.int64) - stamp_ns) / self._fit_ns
+        vecs = np.array([rotation_vector(slerped.T @ matrix_from_quaternion_xyzw(v[0]))
+                         for v in self._attitudes.values[lo:hi]])
+        design = np.stack([np.ones_like(dt), dt, dt * dt], axis=1)
+        at_stamp = np.linalg.lstsq(design, vecs, rcond=None)[0][0]
+        return slerped @ rotation_from_vector(at_stamp)
 
     def _advance_clock(self, stamp_ns: int) -> None:
         if self._newest_ns is None or stamp_ns > self._newest_ns:
@@ -271,21 +301,25 @@ class FrameAssembler:
             return 'attitude_missing'
         return 'camera_info_missing'
 
-    def _ready(self, stamp_ns: int) -> bool:
+    def _bracketed(self, stamp_ns: int) -> bool:
         return (self._fixes.covers(stamp_ns) and self._attitudes.covers(stamp_ns)
                 and (self._have_camera_info or not self.config.require_camera_info))
+
+    def _ready(self, stamp_ns: int) -> bool:
+        return self._bracketed(stamp_ns) and self._attitudes.covers(stamp_ns + self._fit_ns)
 
     def _drain(self) -> list[Frame]:
         frames: list[Frame] = []
         while self._pending:
             head = self._pending[0]
-            if self._ready(head.stamp_ns):
+            waited = self._newest_ns is not None and \
+                self._newest_ns - head.stamp_ns > self._max_wait_ns
+            if self._ready(head.stamp_ns) or (waited and self._bracketed(head.stamp_ns)):
                 self._pending.popleft()
                 frame = self._assemble(head)
                 if frame is not None:
                     frames.append(frame)
-            elif self._newest_ns is not None and \
-                    self._newest_ns - head.stamp_ns > self._max_wait_ns:
+            elif waited:
                 self._pending.popleft()
                 self.count_drop(head.stamp_ns, self._missing_reason(head.stamp_ns),
                                 f'not complete {self.config.max_wait_s} s after the image')
@@ -294,7 +328,7 @@ class FrameAssembler:
         oldest = self._pending[0].stamp_ns if self._pending else self._last_image_ns
         if oldest is not None:
             self._fixes.prune(oldest)
-            self._attitudes.prune(oldest)
+            self._attitudes.prune(oldest - self._fit_ns)
         return frames
 
     def _assemble(self, img: _PendingImage) -> Frame | None:
@@ -319,7 +353,8 @@ class FrameAssembler:
         sigma = np.maximum(s_i, s_j)
         i, j, t = att_bracket
         q = slerp_xyzw(self._attitudes.values[i][0], self._attitudes.values[j][0], t)
-        prior = PosePrior(pose=CameraPose(position, matrix_from_quaternion_xyzw(q)),
+        rotation = self._fitted_attitude(img.stamp_ns, matrix_from_quaternion_xyzw(q))
+        prior = PosePrior(pose=CameraPose(position, rotation),
                           position_sigma_m=sigma,
                           attitude_sigma_deg=self.config.attitude_sigma_deg)
         self.frames_out += 1

@@ -8,6 +8,7 @@ from pv_thermal_matcher.core.errors import ConfigError
 from pv_thermal_matcher.core.geometry import (
     CameraIntrinsics,
     EnuFrame,
+    axis_angle_matrix,
     enu_from_optical_dji,
     rotation_angle_deg,
 )
@@ -175,9 +176,86 @@ def test_camera_info_intrinsics_are_used_and_size_checked():
     asm.set_intrinsics(CameraIntrinsics(width_px=320, height_px=256))
     asm.add_fix(_fix(T0 + 10 * S))
     asm.add_attitude(_att(T0 + 10 * S))
+    asm.add_attitude(_att(T0 + 11 * S))  # past the image's attitude fit window
     assert asm.add_image(T0 + 10 * S, _image(), 'mono8') == []
     assert asm.drops == {'image_size_mismatch': 1}
 
+
+
+def _noisy_attitudes(events, sigma_deg, seed=0):
+    """The stream's attitudes, each off the truth by its own random rotation (white noise)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for kind, t in events:
+        if kind == 'att':
+            turn = axis_angle_matrix(rng.normal(size=3), np.radians(rng.normal(0.0, sigma_deg)))
+            out.append(('noisy', t, _truth_rotation(t) @ turn))
+        else:
+            out.append((kind, t, None))
+    return out
+
+
+def _feed_noisy(asm, events):
+    frames = []
+    for kind, t, rot in events:
+        frames += asm.add_attitude(Attitude(t, rot)) if kind == 'noisy' else \
+            _feed_one(asm, kind, t)
+    return frames + asm.flush()
+
+
+def test_the_attitude_fit_averages_the_samples_white_noise():
+    events = _noisy_attitudes(_stream(n_images=20), 0.3)
+    errors = {}
+    for window_s in (0.0, 0.3):
+        frames = _feed_noisy(FrameAssembler(SyncConfig(attitude_fit_half_window_s=window_s),
+                                            origin=ORIGIN), events)
+        assert len(frames) == 20
+        errors[window_s] = np.sqrt(np.mean([rotation_angle_deg(
+            f.prior.pose.enu_from_optical, _truth_rotation(f.stamp_ns)) ** 2 for f in frames]))
+    # 12 samples in the window against the two around the stamp
+    assert errors[0.3] < 0.7 * errors[0.0], errors
+
+
+def test_the_attitude_fit_keeps_a_turns_steady_acceleration():
+    def accelerating(t_ns):  # yaw rate 3 deg/s growing by 20 deg/s^2
+        dt = (t_ns - T0) / S
+        return enu_from_optical_dji(0.0, -90.0, 20.0 + 3.0 * dt + 10.0 * dt * dt)
+
+    worst = {}
+    for window_s in (0.3, 0.0):
+        asm = FrameAssembler(SyncConfig(attitude_fit_half_window_s=window_s), origin=ORIGIN)
+        frames = []
+        for kind, t in _stream(n_images=3):
+            frames += asm.add_attitude(Attitude(t, accelerating(t))) if kind == 'att' else \
+                _feed_one(asm, kind, t)
+        frames += asm.flush()
+        assert len(frames) == 3
+        worst[window_s] = max(rotation_angle_deg(f.prior.pose.enu_from_optical,
+                                                 accelerating(f.stamp_ns)) for f in frames)
+    assert worst[0.3] < 1e-6 < 1e-3 < worst[0.0], worst  # the slerp misses the curvature
+
+
+def test_an_image_waits_for_its_fit_window_but_is_never_dropped_for_it():
+    asm = FrameAssembler(SyncConfig(max_wait_s=100.0), origin=ORIGIN)
+    # The attitude stream stops 0.1 s after the only image: its bracket is complete, its
+    # 0.3 s window is not. It waits, then is assembled from the samples it has.
+    events = [e for e in _stream(n_images=1) if not (e[0] == 'att' and e[1] > T0 + 0.6 * S)]
+    frames = []
+    for kind, t in events:
+        frames += _feed_one(asm, kind, t)
+    assert frames == [] and asm.pending == 1
+    frames = asm.flush()
+    assert [f.stamp_ns for f in frames] == [T0 + S // 2] and asm.dropped == 0
+    assert rotation_angle_deg(frames[0].prior.pose.enu_from_optical,
+                              _truth_rotation(T0 + S // 2)) < 1e-6
+    # ... and after max_wait_s of the other streams without the flush
+    asm = FrameAssembler(SyncConfig(max_wait_s=1.0), origin=ORIGIN)
+    late = [e for e in _stream(n_images=3) if not (e[0] == 'att' and e[1] > T0 + 0.6 * S)]
+    frames = []
+    for kind, t in late:
+        frames += _feed_one(asm, kind, t)
+    assert [f.stamp_ns for f in frames] == [T0 + S // 2]
+    assert asm.drops == {'attitude_missing': 2}  # the later ones have no attitude at all
 
 def test_slerp_midpoint_and_sign_flip():
     qa = np.array([0.0, 0.0, 0.0, 1.0])
@@ -192,6 +270,8 @@ def test_sync_config_refuses_bad_values():
         SyncConfig(gnss_tolerance_s=0.0)
     with pytest.raises(ConfigError, match='origin_mode'):
         SyncConfig(origin_mode='somewhere')
+    with pytest.raises(ConfigError, match='attitude_fit_half_window_s'):
+        SyncConfig(attitude_fit_half_window_s=-0.1)
     asm = FrameAssembler(SyncConfig(origin_mode='configured', origin_latitude_deg=47.0,
                                     origin_longitude_deg=8.0, origin_altitude_m=500.0))
     assert asm.origin == ORIGIN
