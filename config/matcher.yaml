@@ -357,8 +357,8 @@ matcher_node:
     sync.position_sigma_up_m: 3.0
     # one-sigma of the attitude prior (~0.3-1 deg gimbal IMU)
     sync.attitude_sigma_deg: 1.0
-    # sync.attitude_fit_half_window_s (float; see SyncConfig)
-    sync.attitude_fit_half_window_s: 0.3
+    # s; 0.3 measured (see the README)
+    sync.attitude_fit_half_window_s: 0.0
     # ENU origin: the first accepted fix, or the fields below
     sync.origin_mode: 'first_fix'
     # used when origin_mode == 'configured'

@@ -483,7 +483,10 @@ class SyncConfig:
     # relative attitude of two images carries twice (measured on the 1000-image utility bag's
     # 20 Hz stream, consecutive images' roll/pitch error difference 0.35 -> 0.18 deg RMS, yaw
     # 0.35 -> 0.32 deg; a linear fit over 0.15 s: 0.17 deg but yaw 0.37 deg at the turns).
-    attitude_fit_half_window_s: float = 0.3
+    # Off by default: on, the 1000-image surveys came out at 0.110 / 0.105 m in 3D (off 0.132 /
+    # 0.165 m), but the 100 m survey's flight-height probe agreed on a row alias at 55 m (its
+    # three first pairs, less noisy, agreed with each other): 3.6 % of its pairs right.
+    attitude_fit_half_window_s: float = 0.0  # s; 0.3 measured (see the README)
     origin_mode: str = 'first_fix'  # ENU origin: the first accepted fix, or the fields below
     origin_latitude_deg: float = 0.0  # used when origin_mode == 'configured'
     origin_longitude_deg: float = 0.0

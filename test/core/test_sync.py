@@ -236,7 +236,8 @@ def test_the_attitude_fit_keeps_a_turns_steady_acceleration():
 
 
 def test_an_image_waits_for_its_fit_window_but_is_never_dropped_for_it():
-    asm = FrameAssembler(SyncConfig(max_wait_s=100.0), origin=ORIGIN)
+    fit = {'attitude_fit_half_window_s': 0.3}
+    asm = FrameAssembler(SyncConfig(max_wait_s=100.0, **fit), origin=ORIGIN)
     # The attitude stream stops 0.1 s after the only image: its bracket is complete, its
     # 0.3 s window is not. It waits, then is assembled from the samples it has.
     events = [e for e in _stream(n_images=1) if not (e[0] == 'att' and e[1] > T0 + 0.6 * S)]
@@ -249,7 +250,7 @@ def test_an_image_waits_for_its_fit_window_but_is_never_dropped_for_it():
     assert rotation_angle_deg(frames[0].prior.pose.enu_from_optical,
                               _truth_rotation(T0 + S // 2)) < 1e-6
     # ... and after max_wait_s of the other streams without the flush
-    asm = FrameAssembler(SyncConfig(max_wait_s=1.0), origin=ORIGIN)
+    asm = FrameAssembler(SyncConfig(max_wait_s=1.0, **fit), origin=ORIGIN)
     late = [e for e in _stream(n_images=3) if not (e[0] == 'att' and e[1] > T0 + 0.6 * S)]
     frames = []
     for kind, t in late:
