@@ -272,11 +272,16 @@ def quaternion_xyzw_from_matrix(r: np.ndarray) -> np.ndarray:
 
 def rotation_angle_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
     """Angle of the rotation r_a^T r_b, degrees in [0, 180]."""
-    r = np.asarray(r_a).T @ np.asarray(r_b)
-    # atan2 of sine and cosine stays accurate for tiny angles, where acos(trace) loses digits.
-    sin = 0.5 * math.hypot(r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1])
-    cos = 0.5 * (np.trace(r) - 1.0)
-    return math.degrees(math.atan2(sin, cos))
+    return math.degrees(_skew_half_and_angle(np.asarray(r_a).T @ np.asarray(r_b))[1])
+
+
+def _skew_half_and_angle(r: np.ndarray) -> tuple[np.ndarray, float]:
+    """Of a rotation matrix: half its skew part (axis times the angle's sine) and its angle
+    (rad, [0, pi]). atan2 of sine and cosine stays accurate for tiny angles, where
+    acos(trace) loses digits."""
+    r = np.asarray(r, dtype=np.float64)
+    v = 0.5 * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return v, math.atan2(float(np.linalg.norm(v)), 0.5 * (np.trace(r) - 1.0))
 
 
 def axis_angle_matrix(axis: np.ndarray, angle_rad: float) -> np.ndarray:
@@ -287,13 +292,10 @@ def axis_angle_matrix(axis: np.ndarray, angle_rad: float) -> np.ndarray:
     return np.eye(3) + math.sin(angle_rad) * k + (1 - math.cos(angle_rad)) * (k @ k)
 
 
-
 def rotation_vector(r: np.ndarray) -> np.ndarray:
     """Rotation vector (3,) of a rotation matrix (axis times angle, rad; angles below pi)."""
-    r = np.asarray(r, dtype=np.float64)
-    v = 0.5 * np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    v, angle = _skew_half_and_angle(r)
     sin = float(np.linalg.norm(v))
-    angle = math.atan2(sin, 0.5 * (np.trace(r) - 1.0))
     return v * (angle / sin) if sin > 1e-12 else v
 
 
@@ -302,6 +304,7 @@ def rotation_from_vector(v: np.ndarray) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
     angle = float(np.linalg.norm(v))
     return axis_angle_matrix(v, angle) if angle > 1e-12 else np.eye(3)
+
 
 # Optical axes (x right, y down, z forward) expressed in a forward-right-down body frame.
 _FRD_FROM_OPTICAL = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])

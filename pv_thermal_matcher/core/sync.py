@@ -8,11 +8,11 @@ Rules (all times are header stamps, integer nanoseconds):
 
 * Positions are converted to the local ENU frame of an origin the assembler owns (the first
   accepted fix, or the configured one) and interpolated linearly to the image stamp; attitudes are
-  interpolated by slerp, then fitted: a local quadratic in time of the samples within
-  ``attitude_fit_half_window_s`` of the stamp (rotation vectors from the slerp), whose value at
-  the stamp is the prior (at least 2 samples each side, else the slerp). Both bracketing samples
-  must lie within the stream's tolerance of the image stamp (a sample exactly at the stamp
-  brackets it on both sides).
+  interpolated by slerp and, when ``attitude_fit_half_window_s`` > 0 (off by default), fitted:
+  a local quadratic in time of the samples within that of the stamp (rotation vectors from the
+  slerp), whose value at the stamp is the prior (at least 2 samples each side, else the
+  slerp). Both bracketing samples must lie within the stream's tolerance of the image stamp (a
+  sample exactly at the stamp brackets it on both sides).
 * An image whose bracketing sample has not arrived yet waits in a bounded buffer. It is dropped
   when the newest stamp seen on any stream is ``max_wait_s`` past it, when the buffer overflows
   (oldest first), or at :meth:`FrameAssembler.flush`. A bracketed image waits for the rest of its
@@ -270,11 +270,13 @@ class FrameAssembler:
         samples within the fit window, as rotation vectors from ``slerped`` (the slerp of the
         two around the stamp), evaluated at the stamp; ``slerped`` itself when the window is
         off or holds fewer than 2 samples on a side."""
+        if self._fit_ns <= 0:
+            return slerped
         stamps = self._attitudes.stamps
         lo = bisect.bisect_left(stamps, stamp_ns - self._fit_ns)
         hi = bisect.bisect_right(stamps, stamp_ns + self._fit_ns)
         mid = bisect.bisect_left(stamps, stamp_ns)
-        if self._fit_ns <= 0 or mid - lo < 2 or hi - mid < 2:
+        if mid - lo < 2 or hi - mid < 2:
             return slerped
         dt = (np.array(stamps[lo:hi], dtype=np.int64) - stamp_ns) / self._fit_ns
         vecs = np.array([rotation_vector(slerped.T @ matrix_from_quaternion_xyzw(v[0]))

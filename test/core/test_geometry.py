@@ -20,6 +20,8 @@ from pv_thermal_matcher.core.geometry import (
     plane_homography,
     quaternion_xyzw_from_matrix,
     rotation_angle_deg,
+    rotation_from_vector,
+    rotation_vector,
 )
 
 INTR = CameraIntrinsics()
@@ -114,3 +116,12 @@ def test_enu_round_trip_and_bad_origin():
     assert np.allclose(frame.enu_from_geodetic(geo[:, 0], geo[:, 1], geo[:, 2]), enu, atol=1e-6)
     with pytest.raises(ConfigError):
         EnuFrame(123.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize('vector', [[0.1, -0.2, 0.3], [1e-13, 0.0, 0.0], [0.0, 3.0, 0.0]])
+def test_rotation_vectors_round_trip_and_measure_the_angle(vector):
+    r = rotation_from_vector(vector)
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(rotation_vector(r), vector, atol=1e-9)
+    assert rotation_angle_deg(np.eye(3), r) == pytest.approx(np.degrees(np.linalg.norm(vector)),
+                                                            abs=1e-9)
