@@ -339,6 +339,8 @@ matcher_node:
     flight_height_probe_min_ties: 30
     # agreeing measured pairs for a decision
     flight_height_probe_pairs_min: 3
+    # flight_height_probe_density_tolerance (float; see PipelineConfig)
+    flight_height_probe_density_tolerance: 0.1
     # flight_height_tolerance (float; see PipelineConfig)
     flight_height_tolerance: 0.25
     # both bracketing fixes within this of the image (5-10 Hz GNSS)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,6 +35,7 @@ from .densify import (
 )
 from .errors import ConfigError, InputError, PvThermalError
 from .frontend import Frontend
+from .geometry import footprint_en, footprint_overlap
 from .neighbours import yaw_difference_deg
 from .smoother import Smoother, SmootherUpdate, release_freed_memory
 from .types import Frame, FrameResult, FrameStats, SurveyResult
@@ -86,7 +87,8 @@ class PipelineConfig:
     # images of a 64-image survey). Each of the first ``flight_height_probe_images`` images is
     # matched again against the image before it at each of these heights
     # above the ground (priors as the prediction); the ties of the height nearest the
-    # configured one among those giving at least half the most ties (and
+    # configured one among those whose ties per predicted overlap come within
+    # ``flight_height_probe_density_tolerance`` of the best (and that give
     # ``flight_height_probe_min_ties``), intersected through the priors, measure the ground
     # (``ground_height_percentile``). One pair's measurement is only as good as the
     # priors' relative attitude (half a degree is 10 % of a 100 px parallax: 68.6 m on an
@@ -101,6 +103,14 @@ class PipelineConfig:
     flight_height_probe_images: int = 8
     flight_height_probe_min_ties: int = 30
     flight_height_probe_pairs_min: int = 3  # agreeing measured pairs for a decision
+    # A row alias matched at a lower height than the flight's (a longer predicted shift, one
+    # row too far) predicts less overlap but finds fewer ties still (its repetition lacks the
+    # scene's unique features): the 100 m survey's 55 m alias gave 0.78-0.81 of the true
+    # height's ties per overlap, and at half the most ties it passed the old rule (most ties,
+    # then nearest the configured height) in three pairs that agreed on it. One at a higher
+    # height overlaps more and gives more ties at about the same density: within this
+    # fraction of the best the configured height decides.
+    flight_height_probe_density_tolerance: float = 0.1
     flight_height_tolerance: float = 0.25
 
     def __post_init__(self) -> None:
@@ -121,7 +131,22 @@ class PipelineConfig:
         check_range(self, 'flight_height_probe_images', 0, 1000000)
         check_range(self, 'flight_height_probe_min_ties', 1, 1000000)
         check_range(self, 'flight_height_probe_pairs_min', 1, 1000000)
+        check_range(self, 'flight_height_probe_density_tolerance', 0.0, 1.0)
         check_range(self, 'flight_height_tolerance', 0.0, 10.0)
+
+
+def probe_height_choice(candidates: Sequence[tuple[float, int, float]], configured_m: float,
+                        density_tolerance: float) -> int:
+    """Index of the flight height a probed pair is measured at, of (height m, tie count,
+    predicted footprint overlap) candidates: the one nearest ``configured_m`` among those whose
+    ties per overlap come within ``density_tolerance`` of the best. Not the most ties: a
+    shorter predicted shift matched on a repetition (a row one baseline short) overlaps more
+    and gives more ties (a 40 m flight at 70 % overlap: 120 m won), a longer one fewer but
+    more than half the most (the 100 m survey's 55 m alias)."""
+    density = [n / max(overlap, 0.1) for _, n, overlap in candidates]  # (no overlap: 0.1)
+    keep = (1.0 - density_tolerance) * max(density)
+    return min((i for i, d in enumerate(density) if d >= keep),
+               key=lambda i: abs(math.log(candidates[i][0] / configured_m)))
 
 
 @dataclass(frozen=True)
@@ -293,28 +318,28 @@ class Pipeline:
 
     def _measure_ground(self, old, new) -> float | None:
         """One pair's ground (ENU up, m, the priors' datum): matched at every candidate height,
-        the ties of the height nearest ``flight_height_m`` among those giving at least half the
-        most intersected through the priors, at the ground percentile; None when no height
-        gives ``flight_height_probe_min_ties``. (The tie count
-        is flat over the heights the coarse search can correct: it says where the pair
-        matches, the intersection how high the ground is.)"""
+        the ties of the height nearest ``flight_height_m`` among those whose ties per predicted
+        footprint overlap come within ``flight_height_probe_density_tolerance`` of the best,
+        intersected through the priors, at the ground percentile; None when no height gives
+        ``flight_height_probe_min_ties``. (The tie count is flat over the heights the coarse
+        search can correct: it says where the pair matches, the intersection how high the
+        ground is.)"""
         altitude_m = float(new.prior.pose.position_enu_m[2])
-        tried = []
+        need = self.config.flight_height_probe_min_ties
+        tried = []  # (height, tie count, predicted overlap, ties)
         for height_m in self.config.flight_height_candidates_m:
             ground = altitude_m - height_m
             ties, _ = self.frontend.match_stored(old, new, old.prior.pose, new.prior.pose,
                                                  ground_height_m=ground, surface_m=ground)
-            tried.append((height_m, ties))
-        need = self.config.flight_height_probe_min_ties
-        most = max(len(t.keys_b) for _, t in tried)
-        if most < need:
+            if len(ties.keys_b) < need:
+                continue
+            overlap = footprint_overlap(footprint_en(old.prior.pose, old.intrinsics, ground),
+                                        footprint_en(new.prior.pose, new.intrinsics, ground))
+            tried.append((height_m, len(ties.keys_b), overlap, ties))
+        if not tried:
             return None
-        # The height nearest the configured one among those matching about as well as the
-        # best: a shorter predicted shift matched on a repetition (a row one baseline short)
-        # overlaps more and gives more ties (a 40 m flight at 70 % overlap: 120 m won).
-        configured = self.config.flight_height_m
-        _, best = min(((h, t) for h, t in tried if len(t.keys_b) >= max(need, most / 2)),
-                      key=lambda ht: abs(math.log(ht[0] / configured)))
+        best = tried[probe_height_choice([t[:3] for t in tried], self.config.flight_height_m,
+                                         self.config.flight_height_probe_density_tolerance)][3]
         x = triangulate(old.prior.pose, new.prior.pose, old.intrinsics, new.intrinsics,
                         best.uv_a, best.uv_b)
         heights = x[np.isfinite(x).all(axis=1), 2]

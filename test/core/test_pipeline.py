@@ -7,7 +7,7 @@ import pytest
 
 from pv_thermal_matcher.core.config import ConfigError, flatten, unflatten
 from pv_thermal_matcher.core.geometry import CameraPose
-from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig
+from pv_thermal_matcher.core.pipeline import Pipeline, PipelineConfig, probe_height_choice
 from pv_thermal_matcher.core.types import Frame, PosePrior
 from pv_thermal_matcher.sim.evaluate import helmert
 from pv_thermal_matcher.sim.flight import FlightConfig
@@ -199,10 +199,28 @@ def test_a_flight_height_within_the_tolerance_keeps_the_configured_ground():
         PipelineConfig(flight_height_candidates_m=(0.0, 40.0))
 
 
+def test_the_probe_measures_at_the_densest_height_not_at_a_row_alias():
+    """Recorded candidates (height m, ties, predicted footprint overlap) of two probed pairs
+    of simulated surveys read with the default 40 m. A 120 m flight: its 70 m row alias (a
+    longer predicted shift, one row too far) gives more than half the most ties, nearest 40 m
+    (the rule before: its surveys agreed on 72 m), but fewer per overlap. A 40 m flight: its
+    90 m alias (one row short) gives more ties at the same density; 40 m is kept."""
+    flight_120 = [(50.0, 42, 0.519), (55.0, 42, 0.563), (70.0, 69, 0.656), (80.0, 69, 0.700),
+                  (130.0, 102, 0.816), (150.0, 102, 0.840)]
+    flight_40 = [(25.0, 238, 0.66), (30.0, 352, 0.72), (40.0, 482, 0.78), (45.0, 482, 0.81),
+                 (55.0, 520, 0.84), (60.0, 520, 0.85), (90.0, 537, 0.90), (100.0, 536, 0.91),
+                 (115.0, 525, 0.92), (130.0, 519, 0.92)]
+    tolerance = PipelineConfig().flight_height_probe_density_tolerance
+    assert flight_120[probe_height_choice(flight_120, 40.0, tolerance)][0] == 130.0
+    assert flight_40[probe_height_choice(flight_40, 40.0, tolerance)][0] == 40.0
+    assert flight_120[probe_height_choice(flight_120, 40.0, 1.0)][0] == 50.0  # density off
+
+
 @pytest.mark.parametrize(('field', 'value'), [('flight_height_probe_images', -1),
                                               ('flight_height_probe_min_ties', 0),
                                               ('flight_height_probe_pairs_min', 0),
                                               ('flight_height_tolerance', -0.1),
+                                              ('flight_height_probe_density_tolerance', 1.5),
                                               ('flight_height_candidates_m',
                                                (40.0, float('nan')))])
 def test_flight_height_probe_settings_out_of_range_name_the_field(field, value):
