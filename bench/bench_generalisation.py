@@ -30,6 +30,8 @@ SURVEYS: dict[str, list[str]] = {
                '--altitude-m', '100', '--seed', '3100'],
     'alt25': ['--layout', 'dense', '--strips', '3', '--images-per-strip', '16',
               '--altitude-m', '25', '--seed', '325'],
+    'utility_alt120': ['--layout', 'utility', '--strips', '3', '--images-per-strip', '12',
+                       '--altitude-m', '120', '--seed', '3120'],
     'utility_alt80': ['--layout', 'utility', '--strips', '3', '--images-per-strip', '14',
                       '--altitude-m', '80', '--seed', '42'],
     'rooftop_alt60': ['--layout', 'rooftop', '--strips', '3', '--images-per-strip', '14',
