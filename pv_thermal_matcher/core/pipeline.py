@@ -106,8 +106,8 @@ class PipelineConfig:
     # A row alias matched at a lower height than the flight's (a longer predicted shift, one
     # row too far) predicts less overlap but finds fewer ties still (its repetition lacks the
     # scene's unique features): the 100 m survey's 55 m alias gave 0.78-0.81 of the true
-    # height's ties per overlap, and at half the most ties it passed the old rule (most ties,
-    # then nearest the configured height) in three pairs that agreed on it. One at a higher
+    # height's ties per overlap, and with more than half the most ties it passed the old rule
+    # (nearest the configured height among those) in three pairs that agreed on it. One at a higher
     # height overlaps more and gives more ties at about the same density: within this
     # fraction of the best the configured height decides.
     flight_height_probe_density_tolerance: float = 0.1
