@@ -484,8 +484,10 @@ class SyncConfig:
     # 20 Hz stream, consecutive images' roll/pitch error difference 0.35 -> 0.18 deg RMS, yaw
     # 0.35 -> 0.32 deg; a linear fit over 0.15 s: 0.17 deg but yaw 0.37 deg at the turns).
     # Off by default: on, the 1000-image surveys came out at 0.110 / 0.105 m in 3D (off 0.132 /
-    # 0.165 m), but the 100 m survey's flight-height probe agreed on a row alias at 55 m (its
-    # three first pairs, less noisy, agreed with each other): 3.6 % of its pairs right.
+    # 0.165 m), but the rooftop surveys lost images (32FC1 62/64, off 64/64; 60 m cameras
+    # 0.124/0.127/0.084 m, off 0.072/0.075/0.068 m) and the 3758-image one cross-strip pairs
+    # (88.6 % right, off 92.4 %). (Its first trial also had the 100 m survey's flight-height
+    # probe agree on a row alias, fixed by the probe's density rule.)
     attitude_fit_half_window_s: float = 0.0  # s; 0.3 measured (see the README)
     origin_mode: str = 'first_fix'  # ENU origin: the first accepted fix, or the fields below
     origin_latitude_deg: float = 0.0  # used when origin_mode == 'configured'
