@@ -307,6 +307,12 @@ matcher_node:
     densify.consensus_wide_images: 30
     # a pair off its median by more: dropped
     densify.consensus_wide_tolerance_m: 0.5
+    # the pairs around a pair (images each way, both sides); 0: off
+    densify.track_images: 0
+    # ... at least this many of them, or the block's prediction
+    densify.track_min_pairs: 3
+    # a larger median is not used (its pairs may be off themselves)
+    densify.track_max_m: 0.6
     # ties on tracks higher above the ground: skipped
     densify.raised_above_ground_m: 3.0
     # grid cell of the local ground (m)

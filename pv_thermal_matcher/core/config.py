@@ -803,6 +803,22 @@ class DensifyConfig:
     # wanders by ~0.1 m over 30 s here, the block with it; a module is 1 m). 0: off.
     consensus_wide_images: int = 30  # the wider neighbourhood (images each way, both sides)
     consensus_wide_tolerance_m: float = 0.5  # a pair off its median by more: dropped
+    # Predictions tracked along the strips: a pair is matched with its second image's pose
+    # moved by the median east/north block difference of the pairs matched before it around
+    # it (both images within this many images in flight order; at least
+    # ``track_min_pairs`` of them, the median at most ``track_max_m``). The block's error
+    # between two strips grows from where they were tied in the first pass (their shared
+    # turn) to 0.3-0.5 m at their far ends (the GNSS's wander between strips flown minutes
+    # apart); pairs there were predicted half a module off, and a stretch of them matched the
+    # repetition (3758-image survey, strips 5-7 against 8-9). The pass reads the images in
+    # flight order, so it meets a strip pair from its tied end first. Off by default: on the
+    # first 1800 images of that survey it left a third fewer wrong cross-strip ties (pair
+    # precision 96.6 -> 97.7 %) but the cluster stayed and the cameras moved from
+    # 0.335/0.088/0.146 to 0.297/0.132/0.244 m; on the dense 1000-image survey 0.165 -> 0.132 m
+    # (session 21, README Limits).
+    track_images: int = 0  # the pairs around a pair (images each way, both sides); 0: off
+    track_min_pairs: int = 3  # ... at least this many of them, or the block's prediction
+    track_max_m: float = 0.6  # a larger median is not used (its pairs may be off themselves)
     # Rooftop arrays: a cross-strip pair's plane cannot predict both the roof and the ground
     # (metres of parallax over the strip spacing), and the surface it misses matches one
     # module off. Ties on tracks higher than this above the pair's ground are not linked
@@ -843,6 +859,9 @@ class DensifyConfig:
         check_range(self, 'consensus_tolerance_m', 0.0, 100.0, low_open=True)
         check_range(self, 'consensus_wide_images', 0, 10**6)
         check_range(self, 'consensus_wide_tolerance_m', 0.0, 100.0, low_open=True)
+        check_range(self, 'track_images', 0, 10**6)
+        check_range(self, 'track_min_pairs', 1, 10**6)
+        check_range(self, 'track_max_m', 0.0, 100.0, low_open=True)
         check_range(self, 'raised_above_ground_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'ground_cell_m', 0.0, 10000.0, low_open=True)
         check_range(self, 'min_ties', 1, 10**6)

@@ -78,6 +78,7 @@ class DensifyStats:
     candidate_pairs: int = 0  # planned: overlapping aligned pairs not matched before
     matched_pairs: int = 0  # matched with at least min_ties ties
     rejected_consensus: int = 0  # the block's difference disagrees with the pairs around it
+    tracked_pairs: int = 0  # pairs tried with the prediction tracked from the pairs around them
     rejected_turn: int = 0  # pairs of a predicted turn image its other pairs do not confirm
     rejected_shift: int = 0  # the block puts the two sides more than shift_max_m apart
     rejected_conflicts: int = 0  # pairs contradicting the tracks, not linked
@@ -428,6 +429,8 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     stored: dict = {}
     stored_poor: dict = {}
     matched: list[_Matched] = []
+    order = {s: i for i, s in enumerate(sorted(poses))}
+    tracked = _Tracked(order, config)
     for frame in frames:
         if not pairs:
             break
@@ -454,12 +457,13 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
                 continue
             try:
                 m = _match(smoother, frontend, old, new_poor if poor_pair else new, poses,
-                           surfaces, config)
+                           surfaces, config, shift_b_m=tracked.shift_m(a, stamp))
             except Exception:  # a degenerate pair is a counted skip
                 stats.errors += 1
                 continue
             if m is not None:
                 matched.append(m)
+                tracked.add(m)
         if last_use.get(stamp, 0) > stamp:
             if new is not None:
                 stored[stamp] = new
@@ -479,7 +483,7 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     kept = [m for m in matched if m.stamp_a not in unconfirmed and m.stamp_b not in unconfirmed]
     stats.rejected_turn = len(matched) - len(kept)
     matched = kept
-    order = {s: i for i, s in enumerate(sorted(poses))}
+    stats.tracked_pairs = tracked.used
     last_pair = {}  # stamp -> index of the last matched pair it is in
     for i, m in enumerate(matched):
         last_pair[m.stamp_a] = last_pair[m.stamp_b] = i
@@ -532,11 +536,56 @@ class _Matched:
     ground_m: float  # the pair's ground height (ENU up, m)
 
 
+class _Tracked:
+    """The block's east/north difference along the strips, from the pairs matched so far
+    (``track_*`` of DensifyConfig): the prediction of the next pair around them."""
+
+    def __init__(self, order: Mapping[int, int], config: DensifyConfig) -> None:
+        self._order, self._config = order, config
+        self._ia: list[int] = []
+        self._ib: list[int] = []
+        self._diff: list[np.ndarray] = []
+        self.used = 0  # pairs given a tracked prediction
+
+    def add(self, m: _Matched) -> None:
+        if m.difference_m is not None:
+            self._ia.append(self._order[m.stamp_a])
+            self._ib.append(self._order[m.stamp_b])
+            self._diff.append(np.asarray(m.difference_m[:2], dtype=np.float64))
+
+    def shift_m(self, stamp_a: int, stamp_b: int) -> np.ndarray | None:
+        """The east/north move of ``stamp_b``'s pose, or None (too few pairs around, or
+        their median beyond ``track_max_m``)."""
+        w = self._config.track_images
+        if w == 0 or not self._diff:
+            return None
+        # Pairs come in flight order of their later image: those near this one are recent.
+        recent = slice(max(0, len(self._diff) - 16 * w), len(self._diff))
+        ia = np.asarray(self._ia[recent])
+        ib = np.asarray(self._ib[recent])
+        near = ((np.abs(ia - self._order[stamp_a]) <= w)
+                & (np.abs(ib - self._order[stamp_b]) <= w))
+        if near.sum() < self._config.track_min_pairs:
+            return None
+        median = np.median(np.asarray(self._diff[recent])[near], axis=0)
+        if float(np.linalg.norm(median)) > self._config.track_max_m:
+            return None
+        self.used += 1
+        return median
+
+
 def _match(smoother: Smoother, frontend: Frontend, old, new, poses: Mapping[int, CameraPose],
-           surfaces: Mapping[int, _Surface], config: DensifyConfig) -> _Matched | None:
+           surfaces: Mapping[int, _Surface], config: DensifyConfig,
+           shift_b_m: np.ndarray | None = None) -> _Matched | None:
+    """Match a planned pair from the refined poses, the later image's moved by
+    ``shift_b_m`` (east/north, m: where the pairs around it put the block's difference)."""
     sa, sb = surfaces[old.stamp_ns], surfaces[new.stamp_ns]
     ground = 0.5 * (sa.ground_m + sb.ground_m)
-    ties, _ = frontend.match_stored(old, new, poses[old.stamp_ns], poses[new.stamp_ns],
+    pose_b = poses[new.stamp_ns]
+    if shift_b_m is not None:
+        pose_b = replace(pose_b, position_enu_m=pose_b.position_enu_m
+                         - np.array([shift_b_m[0], shift_b_m[1], 0.0]))
+    ties, _ = frontend.match_stored(old, new, poses[old.stamp_ns], pose_b,
                                     ground_height_m=ground,
                                     surface_m=0.5 * (sa.surface_m + sb.surface_m))
     if len(ties.keys_b) < config.min_ties:

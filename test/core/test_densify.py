@@ -482,6 +482,38 @@ def test_a_stretch_of_pairs_a_module_off_stands_out_against_the_wider_strip():
     assert [a for a in range(80) if not agree[a]] == list(stretch)
 
 
+def test_a_pair_is_predicted_from_the_block_difference_of_the_pairs_matched_around_it():
+    # Two strips tied at one end (pair 0) and flown in opposite directions, a pair per image
+    # (a, 199 - a), matched in flight order of the later image; the block's east difference
+    # between them grows from 0 at the tied end to 0.5 m at the far end (the GNSS's wander
+    # between the strips). The next pair is predicted from the median of those around it.
+    from pv_thermal_matcher.core.densify import _Tracked
+    order = {i: i for i in range(200)}
+    def diff(a):
+        return [0.5 * a / 80, -0.1, 0.3]  # east grows; up is not used (across the ray)
+    on = DensifyConfig(track_images=30)  # off by default
+    tracked = _Tracked(order, on)
+    assert tracked.shift_m(0, 199) is None  # nothing matched yet
+    for a in range(80):
+        tracked.add(_pair(a, 199 - a, diff(a)))
+    tracked.add(_pair(10, 189, None))  # no difference measured: no evidence
+    shift = tracked.shift_m(80, 119)
+    assert shift is not None and shift.shape == (2,)
+    # The 30 pairs up to it have the median of a in 50..79 (64.5): east 0.403 m.
+    np.testing.assert_allclose(shift, [0.5 * 64.5 / 80, -0.1], atol=1e-9)
+    assert tracked.used == 1
+    # Pairs far away in flight order (the same strips' other end) are not used.
+    assert tracked.shift_m(150, 170) is None
+    # Too few around, a median beyond track_max_m, or off: no tracked prediction.
+    few = _Tracked(order, replace(on, track_min_pairs=40))
+    far = _Tracked(order, replace(on, track_max_m=0.3))
+    off = _Tracked(order, DensifyConfig())
+    for t in (few, far, off):
+        for a in range(80):
+            t.add(_pair(a, 199 - a, diff(a)))
+        assert t.shift_m(80, 119) is None and t.used == 0
+
+
 @pytest.mark.parametrize(('field', 'value'), [('detach_window_images', 0),
                                               ('detach_deviation_min_m', 0.0),
                                               ('detach_step_min_m', -1.0),
@@ -492,7 +524,9 @@ def test_a_stretch_of_pairs_a_module_off_stands_out_against_the_wider_strip():
                                               ('split_pair_factor', -1.0),
                                               ('split_pairs', 'no'),
                                               ('consensus_wide_images', -1),
-                                              ('consensus_wide_tolerance_m', 0.0)])
+                                              ('consensus_wide_tolerance_m', 0.0),
+                                              ('track_images', -1), ('track_min_pairs', 0),
+                                              ('track_max_m', 0.0)])
 def test_detach_settings_out_of_range_name_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         DensifyConfig(**{field: value})
