@@ -814,8 +814,8 @@ class DensifyConfig:
     # flight order, so it meets a strip pair from its tied end first. Off by default: on the
     # first 1800 images of that survey it left a third fewer wrong cross-strip ties (pair
     # precision 96.6 -> 97.7 %) but the cluster stayed and the cameras moved from
-    # 0.335/0.088/0.146 to 0.297/0.132/0.244 m; on the dense 1000-image survey 0.165 -> 0.132 m
-    # (session 21, README Limits).
+    # 0.335/0.088/0.146 to 0.297/0.132/0.244 m; 1000 images: dense 0.165 -> 0.132 m, utility
+    # 0.132 -> 0.163 m (rotation 0.151 -> 0.121 deg; session 21, README Limits).
     track_images: int = 0  # the pairs around a pair (images each way, both sides); 0: off
     track_min_pairs: int = 3  # ... at least this many of them, or the block's prediction
     track_max_m: float = 0.6  # a larger median is not used (its pairs may be off themselves)
