@@ -24,7 +24,9 @@ inside one module. This pass:
    before), best overlap first, at most ``pairs_per_image_max`` new pairs per image;
 2. reads the images again in flight order (``frames``), describes each image that has a pair,
    keeps it until its last partner has been read, and matches each pair with the refined poses
-   through the front end's own pair matcher and criteria (``Frontend.match_stored``);
+   through the front end's own pair matcher and criteria (``Frontend.match_stored``), the
+   later image moved by the block difference of the pairs matched around it when
+   ``track_images`` is on (off by default);
 3. drops a pair with fewer than ``min_ties`` ties, and one whose two sides the block puts
    apart by a different amount than around it (``consensus_images``,
    ``consensus_tolerance_m``, and over ``consensus_wide_images``: the block's error between
