@@ -46,6 +46,7 @@ in rounds each followed by a refinement until one cuts nothing.
 
 from __future__ import annotations
 
+import bisect
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -538,6 +539,12 @@ class _Matched:
     ground_m: float  # the pair's ground height (ENU up, m)
 
 
+def _around(ia: np.ndarray, ib: np.ndarray, at_a: int, at_b: int, images: int) -> np.ndarray:
+    """Which pairs (flight indices of their two images) lie around the pair at (at_a, at_b):
+    both images within ``images`` of its own."""
+    return (np.abs(ia - at_a) <= images) & (np.abs(ib - at_b) <= images)
+
+
 class _Tracked:
     """The block's east/north difference along the strips, from the pairs matched so far
     (``track_*`` of DensifyConfig): the prediction of the next pair around them."""
@@ -559,17 +566,16 @@ class _Tracked:
         """The east/north move of ``stamp_b``'s pose, or None (too few pairs around, or
         their median beyond ``track_max_m``)."""
         w = self._config.track_images
-        if w == 0 or not self._diff:
+        at_b = self._order[stamp_b]
+        # Pairs come in flight order of their later image: those near this one are the last.
+        first = bisect.bisect_left(self._ib, at_b - w)
+        if w == 0 or first == len(self._ib):
             return None
-        # Pairs come in flight order of their later image: those near this one are recent.
-        recent = slice(max(0, len(self._diff) - 16 * w), len(self._diff))
-        ia = np.asarray(self._ia[recent])
-        ib = np.asarray(self._ib[recent])
-        near = ((np.abs(ia - self._order[stamp_a]) <= w)
-                & (np.abs(ib - self._order[stamp_b]) <= w))
+        near = _around(np.asarray(self._ia[first:]), np.asarray(self._ib[first:]),
+                       self._order[stamp_a], at_b, w)
         if near.sum() < self._config.track_min_pairs:
             return None
-        median = np.median(np.asarray(self._diff[recent])[near], axis=0)
+        median = np.median(np.asarray(self._diff[first:])[near], axis=0)
         if float(np.linalg.norm(median)) > self._config.track_max_m:
             return None
         self.used += 1
@@ -641,7 +647,7 @@ def _agree_with_neighbours(matched: list[_Matched], order: Mapping[int, int],
     diff = np.array([np.zeros(3) if m.difference_m is None else m.difference_m
                      for m in matched]).reshape(-1, 3)
     def agrees(p: int, w: int, tolerance_m: float) -> bool:
-        near = known & (np.abs(ia - ia[p]) <= w) & (np.abs(ib - ib[p]) <= w)
+        near = known & _around(ia, ib, ia[p], ib[p], w)
         if not known[p] or near.sum() < 3:
             return True
         centre = np.median(diff[near], axis=0)
