@@ -8,8 +8,12 @@ previous one (the paper's 180 deg rotation between strips); between strips the d
 half circle and takes ``turn_images`` images on it with changing yaw (the paper's strip-end
 images).
 
-The true trajectory is continuous in time: positions and yaw interpolate linearly between the
-capture knots, plus smooth Gauss-Markov wander (path, altitude) and gimbal jitter (roll, pitch,
+The true trajectory is continuous in time and in velocity: positions and yaw follow a cubic
+Hermite curve through the capture knots (Catmull-Rom tangents, so a strip's evenly spaced knots
+stay a straight line flown at constant speed and a turn is a smooth curve: a path kinked at each
+knot, as linear interpolation made it, put the GNSS fixes either side of a turn image on chords
+that cut its corner, and their interpolation 0.3 m off the image's true position, which no
+drone flies), plus smooth Gauss-Markov wander (path, altitude) and gimbal jitter (roll, pitch,
 yaw). :meth:`Trajectory.poses_at` evaluates it at any stamp, so image poses and the sensor streams
 (on their own clocks) come from the same motion.
 
@@ -90,6 +94,23 @@ def gauss_markov(rng: np.random.Generator, n: int, dt_s: float, tau_s: float,
     return out
 
 
+def hermite(s: np.ndarray, knot_s: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """The C1 cubic Hermite curve through ``values`` (K,) at increasing ``knot_s`` (K,),
+    evaluated at ``s``: tangents are the central differences of the neighbouring knots
+    (Catmull-Rom, one-sided at the ends), so evenly spaced collinear knots give linear motion;
+    outside the knots it holds the end values, like :func:`numpy.interp`."""
+    s = np.clip(np.asarray(s, dtype=np.float64), knot_s[0], knot_s[-1])
+    slope = np.empty(len(knot_s))
+    slope[[0, -1]] = (values[[1, -1]] - values[[0, -2]]) / (knot_s[[1, -1]] - knot_s[[0, -2]])
+    slope[1:-1] = (values[2:] - values[:-2]) / (knot_s[2:] - knot_s[:-2])
+    j = np.clip(np.searchsorted(knot_s, s, side='right') - 1, 0, len(knot_s) - 2)
+    h = knot_s[j + 1] - knot_s[j]
+    t = (s - knot_s[j]) / h
+    t2, t3 = t * t, t * t * t
+    return ((2 * t3 - 3 * t2 + 1) * values[j] + (t3 - 2 * t2 + t) * h * slope[j]
+            + (-2 * t3 + 3 * t2) * values[j + 1] + (t3 - t2) * h * slope[j + 1])
+
+
 def smooth_noise(rng: np.random.Generator, n: int, dt_s: float, tau_s: float,
                  sigma: float) -> np.ndarray:
     """Smooth zero-mean noise (n,) with std ``sigma`` and correlation time ~``tau_s``: white noise
@@ -135,11 +156,11 @@ class Trajectory:
     def poses_at(self, stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """True positions (N, 3) ENU m and enu_from_optical (N, 3, 3) at integer-ns stamps."""
         s = (np.asarray(stamps_ns, dtype=np.int64).reshape(-1) - self.t0_ns) * 1e-9
-        pos = np.stack([np.interp(s, self.knot_s, self.knot_en_m[:, 0]),
-                        np.interp(s, self.knot_s, self.knot_en_m[:, 1]),
-                        np.interp(s, self.knot_s, self.knot_up_m)], axis=1)
+        pos = np.stack([hermite(s, self.knot_s, self.knot_en_m[:, 0]),
+                        hermite(s, self.knot_s, self.knot_en_m[:, 1]),
+                        hermite(s, self.knot_s, self.knot_up_m)], axis=1)
         pos += self._interp(s, self.wander)
-        yaw = np.degrees(np.interp(s, self.knot_s, self.knot_yaw_deg))
+        yaw = np.degrees(hermite(s, self.knot_s, self.knot_yaw_deg))
         jit = self._interp(s, self.jitter_deg)
         rot = np.stack([enu_from_optical_dji(r, -90.0 + p, y + dy)
                         for r, p, y, dy in zip(jit[:, 0], jit[:, 1], yaw, jit[:, 2], strict=True)])

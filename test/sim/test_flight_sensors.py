@@ -78,6 +78,38 @@ def test_prior_interpolates_the_streams_at_the_stamp():
         assert rotation_angle_deg(prior.pose.enu_from_optical, pose.enu_from_optical) < 0.1
 
 
+def test_the_path_is_smooth_so_the_turn_images_priors_are_as_good_as_the_strips():
+    # Noiseless 5 Hz fixes, linearly interpolated to each image: on a path kinked at every
+    # capture knot the fixes either side of a turn image lay on chords cutting its corner
+    # (0.34 m off, 0.75 deg at the strips' last images); a drone's path is smooth.
+    exact = SensorConfig(gnss_offset_sigma_m=(0, 0, 0), gnss_wander_sigma_m=(0, 0, 0),
+                         gnss_noise_sigma_m=(0, 0, 0), attitude_bias_sigma_deg=(0, 0, 0),
+                         attitude_noise_sigma_deg=0.0, clock_jitter_s=0.0)
+    survey = simulate(SurveyConfig(flight=FlightConfig(strips=3, images_per_strip=8),
+                                   sensors=exact))
+    turn = survey.plan.strip < 0
+    assert turn.sum() == 4
+    off_m = np.array([np.linalg.norm(survey.prior(i).pose.position_enu_m - p.position_enu_m)
+                      for i, p in enumerate(survey.true_poses)])
+    off_deg = np.array([rotation_angle_deg(survey.prior(i).pose.enu_from_optical,
+                                           p.enu_from_optical)
+                        for i, p in enumerate(survey.true_poses)])
+    assert off_m[turn].max() < 0.1 and off_m.max() < 0.1
+    assert off_deg.max() < 0.1
+    # the strips stay straight lines flown at constant speed between their knots
+    plan = survey.plan
+    mid = plan.stamps_ns[2:6]
+    half = (mid[:-1] + mid[1:]) // 2
+    pos, _ = plan.trajectory.poses_at(half)
+    knots, _ = plan.trajectory.poses_at(mid)
+    wander = plan.trajectory._interp((half - plan.trajectory.t0_ns) * 1e-9,
+                                     plan.trajectory.wander)
+    wander_k = plan.trajectory._interp((mid - plan.trajectory.t0_ns) * 1e-9,
+                                       plan.trajectory.wander)
+    straight = (knots[:-1] - wander_k[:-1] + knots[1:] - wander_k[1:]) / 2
+    assert np.abs(pos - wander - straight).max() < 0.01
+
+
 def test_invalid_configs_name_the_field():
     import pytest
 
