@@ -188,7 +188,7 @@ matcher_node:
     # up
     smoother.refine_gnss_increment_sigma_up_m: 0.3
     # smoother.refine_gnss_increment_max_turn_deg (float; see PipelineConfig)
-    smoother.refine_gnss_increment_max_turn_deg: 10.0
+    smoother.refine_gnss_increment_max_turn_deg: 180.0
     # windows
     smoother.attitude_sigma_scale: 1.0
     # global refinement

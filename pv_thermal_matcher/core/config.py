@@ -554,11 +554,14 @@ class SmootherConfig:
     gnss_increments_in_refinement: bool = True
     refine_gnss_increment_sigma_m: float = 0.2  # east/north
     refine_gnss_increment_sigma_up_m: float = 0.3  # up
-    # ... but not across a turn: consecutive attitude priors this far apart (the 7-image test
-    # survey's turn image steps 0.97 m off in its GNSS difference: cameras 0.025/0.017 m
-    # without increments, 0.035/0.126 m with them across the turn, 0.024/0.037 m with them
-    # elsewhere)
-    refine_gnss_increment_max_turn_deg: float = 10.0
+    # ... between images whose attitude priors differ by at most this (180: across turns
+    # too). 10 deg kept them off the turns while the simulator's path was kinked at each image
+    # and its turn images' fixes stepped up to ~1 m off (the 7-image test survey: 0.035/0.126 m
+    # with them across its turn, 0.024/0.037 m without). On the smooth path a turn's GNSS
+    # difference is good to 0.14 m median (strips 0.11), and without the increments a turn
+    # image is held by its 0.5 m prior alone: at 120 m a few ties trade its shift for a tilt
+    # (utility 120 m survey: 0.139/0.152 m at 10 deg, 0.090/0.093 m at 180; Limits, session 23).
+    refine_gnss_increment_max_turn_deg: float = 180.0
     # Attitude errors are correlated too (a bias of ~1 deg over minutes): at the prior's own
     # sigma, hundreds of images pin the block's orientation to that bias in the global
     # refinement (118 images: 0.51 m absolute X error at 1x, 0.15 m at 20x, GNSS 0.11 m). A

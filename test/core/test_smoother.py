@@ -157,8 +157,9 @@ def test_smoother_config_names_the_bad_field():
 def test_the_global_lm_stops_at_its_relative_tolerance(run, survey):
     """``global_relative_error_tol``: the block's soft modes lower the cost by little per LM
     iteration, so the stopping rule decides how near the optimum the refinement ends: at 1e-6
-    within a millimetre of LM run to 1e-12, at the default (1e-4) millimetres off (4 mm here;
-    the default stays until the pipeline's cuts are judged on converged blocks, see config)."""
+    within a millimetre of LM run to 1e-12, at the default (1e-4) millimetres off (1.7 mm here
+    with the GNSS increments across the turn, 4 mm without; the default stays until the
+    pipeline's cuts are judged on converged blocks, see config)."""
     def refined(tol):
         sm = Smoother(dataclasses.replace(CONFIG, global_relative_error_tol=tol,
                                           global_max_iterations=500))
@@ -169,7 +170,7 @@ def test_the_global_lm_stops_at_its_relative_tolerance(run, survey):
     converged, tight = refined(1e-12), refined(1e-6)
     default = np.array([e.pose.position_enu_m for e in run[0].camera_estimates()])
     assert np.abs(tight - converged).max() < 1e-3, np.abs(tight - converged).max()
-    assert np.abs(default - converged).max() > 2e-3, np.abs(default - converged).max()
+    assert np.abs(default - converged).max() > 1e-3, np.abs(default - converged).max()
 
 
 def test_global_refinement_matches_batch_lm_on_the_same_tie_points(run, survey):
