@@ -95,20 +95,24 @@ def gauss_markov(rng: np.random.Generator, n: int, dt_s: float, tau_s: float,
 
 
 def hermite(s: np.ndarray, knot_s: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """The C1 cubic Hermite curve through ``values`` (K,) at increasing ``knot_s`` (K,),
-    evaluated at ``s``: tangents are the central differences of the neighbouring knots
-    (Catmull-Rom, one-sided at the ends), so evenly spaced collinear knots give linear motion;
-    outside the knots it holds the end values, like :func:`numpy.interp`."""
+    """The C1 cubic Hermite curve through ``values`` (K,) or (K, D) at increasing ``knot_s``
+    (K,), evaluated at ``s`` (N,): (N,) or (N, D). Tangents are the central differences of the
+    neighbouring knots (Catmull-Rom, one-sided at the ends), so evenly spaced collinear knots
+    give linear motion; outside the knots it holds the end values, like :func:`numpy.interp`."""
     s = np.clip(np.asarray(s, dtype=np.float64), knot_s[0], knot_s[-1])
-    slope = np.empty(len(knot_s))
-    slope[[0, -1]] = (values[[1, -1]] - values[[0, -2]]) / (knot_s[[1, -1]] - knot_s[[0, -2]])
-    slope[1:-1] = (values[2:] - values[:-2]) / (knot_s[2:] - knot_s[:-2])
+    v = np.asarray(values, dtype=np.float64)
+    col = v.reshape(len(knot_s), -1)
+    ks = knot_s[:, None]
+    slope = np.empty_like(col)
+    slope[[0, -1]] = (col[[1, -1]] - col[[0, -2]]) / (ks[[1, -1]] - ks[[0, -2]])
+    slope[1:-1] = (col[2:] - col[:-2]) / (ks[2:] - ks[:-2])
     j = np.clip(np.searchsorted(knot_s, s, side='right') - 1, 0, len(knot_s) - 2)
-    h = knot_s[j + 1] - knot_s[j]
-    t = (s - knot_s[j]) / h
+    h = (knot_s[j + 1] - knot_s[j])[:, None]
+    t = (s - knot_s[j])[:, None] / h
     t2, t3 = t * t, t * t * t
-    return ((2 * t3 - 3 * t2 + 1) * values[j] + (t3 - 2 * t2 + t) * h * slope[j]
-            + (-2 * t3 + 3 * t2) * values[j + 1] + (t3 - t2) * h * slope[j + 1])
+    out = ((2 * t3 - 3 * t2 + 1) * col[j] + (t3 - 2 * t2 + t) * h * slope[j]
+           + (-2 * t3 + 3 * t2) * col[j + 1] + (t3 - t2) * h * slope[j + 1])
+    return out.reshape(len(s), *v.shape[1:])
 
 
 def smooth_noise(rng: np.random.Generator, n: int, dt_s: float, tau_s: float,
@@ -136,6 +140,8 @@ class Trajectory:
         self.knot_en_m = knot_en_m
         self.knot_up_m = knot_up_m
         self.knot_yaw_deg = np.unwrap(np.radians(knot_yaw_deg))  # radians, unwrapped
+        # east, north, up and yaw through one curve: each stamp's segment and weights found once
+        self._knot_path = np.column_stack([knot_en_m, knot_up_m, self.knot_yaw_deg])
         span = self.knot_s[-1] + 20.0  # sensor streams run a little beyond the images
         n = int(span / self._GRID_DT_S) + 3
         self.grid_s = np.arange(n) * self._GRID_DT_S - 10.0
@@ -156,11 +162,9 @@ class Trajectory:
     def poses_at(self, stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """True positions (N, 3) ENU m and enu_from_optical (N, 3, 3) at integer-ns stamps."""
         s = (np.asarray(stamps_ns, dtype=np.int64).reshape(-1) - self.t0_ns) * 1e-9
-        pos = np.stack([hermite(s, self.knot_s, self.knot_en_m[:, 0]),
-                        hermite(s, self.knot_s, self.knot_en_m[:, 1]),
-                        hermite(s, self.knot_s, self.knot_up_m)], axis=1)
-        pos += self._interp(s, self.wander)
-        yaw = np.degrees(hermite(s, self.knot_s, self.knot_yaw_deg))
+        path = hermite(s, self.knot_s, self._knot_path)
+        pos = path[:, :3] + self._interp(s, self.wander)
+        yaw = np.degrees(path[:, 3])
         jit = self._interp(s, self.jitter_deg)
         rot = np.stack([enu_from_optical_dji(r, -90.0 + p, y + dy)
                         for r, p, y, dy in zip(jit[:, 0], jit[:, 1], yaw, jit[:, 2], strict=True)])
