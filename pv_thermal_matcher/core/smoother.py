@@ -1193,9 +1193,10 @@ class Smoother:
         difference is accurate to the white noise. Two free images get a factor on their
         position difference; a free image next to a fixed one gets a GPS factor at the fixed
         one's position plus the GNSS difference. This holds the block's scale and shape where a
-        window (or a strip) has little else to hold them. Not across a turn (attitude priors
-        more than ``priors.increment_max_turn_deg`` apart): the simulator's turn images step
-        ~1 m off in their GNSS difference (a fix interpolated across the curve, likely)."""
+        window (or a strip) has little else to hold them. Not between images whose attitude
+        priors are more than ``priors.increment_max_turn_deg`` apart (180, the default: across
+        the turns too; the rule dates from the simulator's kinked path, whose turn images
+        stepped ~1 m off in their GNSS difference)."""
         cfg = self.config
         gap_ns = cfg.gnss_increment_max_gap_s * 1e9
         # Huber: where the GNSS difference is off (seen at strip-end turns: a metre in one

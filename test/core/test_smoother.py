@@ -374,6 +374,35 @@ def test_refinement_ties_consecutive_rotations_by_their_priors_difference(solved
     assert graph.error(tilted) > 1.0
 
 
+def test_the_refinements_gnss_increments_cross_the_turns_unless_limited(solved):
+    """``refine_gnss_increment_max_turn_deg``: by default (180) every pair of consecutive images
+    within ``gnss_increment_max_gap_s`` gets a GNSS-difference factor, the strip-end turns too;
+    a limit drops exactly the pairs whose attitude priors differ by more."""
+    from pv_thermal_matcher.core.geometry import rotation_angle_deg
+    from pv_thermal_matcher.core.smoother import _Priors
+
+    sm = solved
+    assert sm.config.refine_gnss_increment_max_turn_deg == 180.0
+    free = list(range(len(sm._cams)))
+    gap_ns = sm.config.gnss_increment_max_gap_s * 1e9
+    consecutive = [i for i in range(len(free) - 1)
+                   if sm._cams[i + 1].stamp_ns - sm._cams[i].stamp_ns <= gap_ns]
+    turning = [i for i in consecutive if rotation_angle_deg(
+        sm._cams[i].prior.pose.enu_from_optical,
+        sm._cams[i + 1].prior.pose.enu_from_optical) > 10.0]
+    assert turning  # the survey has a strip-end turn
+
+    def factors(max_turn_deg):
+        graph = gtsam.NonlinearFactorGraph()
+        sm._add_gnss_increments(graph, free, set(free), _Priors(
+            increments=True, increment_sigma_m=(0.2, 0.3), increment_max_turn_deg=max_turn_deg,
+            attitude_scale=20.0))
+        return graph.size()
+
+    assert factors(sm.config.refine_gnss_increment_max_turn_deg) == len(consecutive)
+    assert factors(10.0) == len(consecutive) - len(turning)
+
+
 def test_global_solve_keeps_to_its_observation_budget_with_a_share_for_every_image(survey):
     """Beyond ``refine_max_observations`` the global LM takes each image's longest tracks up to
     the largest equal share that keeps the whole within the budget; the other tie points are
