@@ -133,9 +133,11 @@ def make_survey(*, strips: int = 4, per_strip: int = 25, altitude_m: float = 40.
                 pixel_sigma_px: float = 0.5, outlier_fraction: float = 0.1,
                 gnss_offset_sigma_m: float = 1.5, gnss_wander_sigma_m: float = 0.3,
                 gnss_wander_tau_s: float = 120.0, gnss_noise_m: float = 0.05,
-                attitude_sigma_deg: float = 1.0, interval_s: float = 0.75,
-                seed: int = 0) -> SyntheticSurvey:
-    """A seeded synthetic survey; see the module docstring. Defaults: about 4 x 27 images."""
+                attitude_sigma_deg: float = 1.0, attitude_bias_deg: float = 0.0,
+                interval_s: float = 0.75, seed: int = 0) -> SyntheticSurvey:
+    """A seeded synthetic survey; see the module docstring. Defaults: about 4 x 27 images.
+    ``attitude_bias_deg``: every attitude prior also turned by this much about one fixed axis
+    (a sensor bias common to the survey; 0: white noise only)."""
     rng = np.random.default_rng(seed)
     intr = CameraIntrinsics()
     plan = _flight_plan(strips, per_strip, altitude_m, intr, front_overlap, side_overlap,
@@ -170,6 +172,8 @@ def make_survey(*, strips: int = 4, per_strip: int = 25, altitude_m: float = 40.
         gnss = pose.position_enu_m + offset + wander[i] + rng.normal(0.0, gnss_noise_m, 3)
         tilt = axis_angle_matrix(rng.normal(size=3), math.radians(attitude_sigma_deg)
                                  * abs(rng.normal()))
+        tilt = tilt @ axis_angle_matrix(np.array([1.0, 0.6, 0.3]),
+                                        math.radians(attitude_bias_deg))
         prior = PosePrior(CameraPose(gnss, tilt @ pose.enu_from_optical),
                           np.array([2.0, 2.0, 3.0]), attitude_sigma_deg)
         images.append(SyntheticImage(stamps[i], pose, prior, tuple(obs)))

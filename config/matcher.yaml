@@ -189,6 +189,16 @@ matcher_node:
     smoother.refine_gnss_increment_sigma_up_m: 0.3
     # smoother.refine_gnss_increment_max_turn_deg (float; see PipelineConfig)
     smoother.refine_gnss_increment_max_turn_deg: 180.0
+    # 'walk' or 'increments' (the refinement's GNSS terms)
+    smoother.refine_gnss_model: 'walk'
+    # east/north, per fix
+    smoother.refine_gnss_white_sigma_m: 0.15
+    # up
+    smoother.refine_gnss_white_sigma_up_m: 0.25
+    # east/north bias wander per sqrt(second)
+    smoother.refine_gnss_walk_m_per_sqrt_s: 0.05
+    # up
+    smoother.refine_gnss_walk_up_m_per_sqrt_s: 0.08
     # windows
     smoother.attitude_sigma_scale: 1.0
     # global refinement

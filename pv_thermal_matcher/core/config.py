@@ -562,6 +562,20 @@ class SmootherConfig:
     # image is held by its 0.5 m prior alone: at 120 m a few ties trade its shift for a tilt
     # (utility 120 m survey: 0.139/0.152 m at 10 deg, 0.090/0.093 m at 180; Limits, session 23).
     refine_gnss_increment_max_turn_deg: float = 180.0
+    # ... or (refine_gnss_model 'walk') the GNSS error as states: a bias per image that wanders
+    # as a random walk between consecutive images (sigma = rate x sqrt(seconds)), the fix =
+    # position + bias + white noise, one prior of the fix's own sigma on the first bias
+    # (Smoother._add_gnss_walk). The increments treat each step's white noise as independent
+    # and sum to a random walk of 0.2 m per image; the per-image 1.5 m priors, independent,
+    # average to a datum and a shape over a strip that the wander does not have. The walk
+    # holds the shape over tens of seconds (0.3-0.5 m over a minute) and lets it go over
+    # minutes. Its defaults are about twice the simulator's receiver (white 0.08/0.15 m,
+    # wander 0.25/0.45 m over 180 s: 0.026/0.047 m per sqrt(s)).
+    refine_gnss_model: str = 'walk'  # 'walk' or 'increments' (the refinement's GNSS terms)
+    refine_gnss_white_sigma_m: float = 0.15  # east/north, per fix
+    refine_gnss_white_sigma_up_m: float = 0.25  # up
+    refine_gnss_walk_m_per_sqrt_s: float = 0.05  # east/north bias wander per sqrt(second)
+    refine_gnss_walk_up_m_per_sqrt_s: float = 0.08  # up
     # Attitude errors are correlated too (a bias of ~1 deg over minutes): at the prior's own
     # sigma, hundreds of images pin the block's orientation to that bias in the global
     # refinement (118 images: 0.51 m absolute X error at 1x, 0.15 m at 20x, GNSS 0.11 m). A
@@ -655,6 +669,8 @@ class SmootherConfig:
         for name in ('pixel_sigma_px', 'cauchy_k_sigma', 'gnss_sigma_min_m',
                      'gnss_increment_sigma_m', 'gnss_increment_sigma_up_m',
                      'refine_gnss_increment_sigma_m', 'refine_gnss_increment_sigma_up_m',
+                     'refine_gnss_white_sigma_m', 'refine_gnss_white_sigma_up_m',
+                     'refine_gnss_walk_m_per_sqrt_s', 'refine_gnss_walk_up_m_per_sqrt_s',
                      'gnss_increment_max_gap_s',
                      'attitude_sigma_min_deg', 'landmark_prior_sigma_m',
                      'max_triangulation_error_px', 'bootstrap_triangulation_error_px',
@@ -665,6 +681,7 @@ class SmootherConfig:
             check_range(self, name, 0.0, low_open=True)
         check_range(self, 'refine_relative_attitude_sigma_deg', 0.0, 30.0)
         check_range(self, 'refine_gnss_increment_max_turn_deg', 0.0, 180.0)
+        check_choice(self, 'refine_gnss_model', ('walk', 'increments'))
         check_range(self, 'gnss_sigma_scale', 0.1, 100.0)
         check_range(self, 'attitude_sigma_scale', 0.1, 1000.0)
         check_range(self, 'refine_attitude_sigma_scale', 0.1, 1000.0)

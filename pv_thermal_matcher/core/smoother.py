@@ -24,7 +24,9 @@ Design (bounded cost per image, accuracy of a batch adjustment at the end):
 
 GNSS errors are correlated in time (metres of offset, a slow wander): consecutive fixes differ by
 little more than their white noise, so a window gets robust factors on the differences of its
-images' positions (without them a window's scale drifted, 4 m after 100 images); attitude
+images' positions (without them a window's scale drifted, 4 m after 100 images). The global
+refinement models that error as states instead (``refine_gnss_model`` 'walk', ``_add_gnss_walk``):
+a bias per image, a random walk between consecutive ones, white noise on each fix. Attitude
 errors are correlated too, so the attitude prior is a weak regulariser (``attitude_sigma_scale``).
 
 GNSS enters as ``GPSFactor`` (translation in the world frame; ``PriorFactorPose3`` would put the
@@ -60,6 +62,7 @@ from .types import CameraEstimate, Observation, PosePrior, TieKind, TiePoint
 
 X = gtsam.symbol_shorthand.X  # camera pose of image index i
 L = gtsam.symbol_shorthand.L  # tie point of track id j
+G = gtsam.symbol_shorthand.G  # GNSS bias of image index i (Smoother._add_gnss_walk)
 
 _SYMBOL_RE = re.compile(r'Symbol: ([a-zA-Z])(\d+)')
 # A window's LM stops at this relative cost decrease (it runs every image; the next windows
@@ -112,6 +115,9 @@ class _Priors:
     increment_max_turn_deg: float  # ... only between images whose attitude priors differ less
     attitude_scale: float  # times each image's attitude prior sigma
     relative_attitude_sigma_deg: float = 0.0  # consecutive images' relative rotation (0: none)
+    # GNSS error as states instead of per-image priors and increments (_add_gnss_walk):
+    # white sigma east/north and up (m), walk rate east/north and up (m per sqrt(s)); None: off
+    walk: tuple[float, float, float, float] | None = None
 
 
 @dataclass
@@ -139,7 +145,8 @@ class DetachCounts:
 
 
 class _Camera:
-    __slots__ = ('stamp_ns', 'prior', 'intrinsics', 'cal', 'pose', 'aligned', 'tracks')
+    __slots__ = ('stamp_ns', 'prior', 'intrinsics', 'cal', 'pose', 'aligned', 'tracks',
+                 'gnss_bias')
 
     def __init__(self, stamp_ns: int, prior: PosePrior, intrinsics: CameraIntrinsics,
                  cal: gtsam.Cal3_S2) -> None:
@@ -150,6 +157,7 @@ class _Camera:
         self.pose = _pose3(prior.pose)
         self.aligned = False
         self.tracks = array('q')  # ids of the tracks it observes
+        self.gnss_bias: np.ndarray | None = None  # fix minus position (m, ENU), last walk solve
 
 
 class _Track:
@@ -1031,9 +1039,14 @@ class Smoother:
                                          cells=cfg.refine_share_cells if tiles else 1)
         free = sorted({ci for tid in chosen for ci in self._tracks[tid].active_cams()})
         lm = _lm_params(cfg.global_max_iterations, cfg.global_relative_error_tol)
+        increments = (cfg.gnss_increments_in_refinement if gnss_increments is None
+                      else gnss_increments)
+        walk = increments and cfg.refine_gnss_model == 'walk'
         priors = _Priors(
-            increments=(cfg.gnss_increments_in_refinement if gnss_increments is None
-                        else gnss_increments),
+            increments=increments and not walk,
+            walk=(cfg.refine_gnss_white_sigma_m, cfg.refine_gnss_white_sigma_up_m,
+                  cfg.refine_gnss_walk_m_per_sqrt_s, cfg.refine_gnss_walk_up_m_per_sqrt_s
+                  ) if walk else None,
             increment_sigma_m=(cfg.refine_gnss_increment_sigma_m,
                                cfg.refine_gnss_increment_sigma_up_m),
             increment_max_turn_deg=cfg.refine_gnss_increment_max_turn_deg,
@@ -1150,16 +1163,17 @@ class Smoother:
         for ci in free:
             cam = self._cams[ci]
             values.insert(X(ci), cam.pose)
-            sig = np.maximum(cam.prior.position_sigma_m * cfg.gnss_sigma_scale,
-                             cfg.gnss_sigma_min_m)
-            graph.add(gtsam.GPSFactor(X(ci), cam.prior.pose.position_enu_m,
-                                      gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            if priors.walk is None:
+                graph.add(gtsam.GPSFactor(X(ci), cam.prior.pose.position_enu_m,
+                                          gtsam.noiseModel.Diagonal.Sigmas(self._gnss_sigma(ci))))
             rot_sig = math.radians(max(cam.prior.attitude_sigma_deg * priors.attitude_scale,
                                        cfg.attitude_sigma_min_deg))
             graph.add(gtsam.PoseRotationPrior3D(X(ci), gtsam.Rot3(cam.prior.pose.enu_from_optical),
                                                 gtsam.noiseModel.Isotropic.Sigma(3, rot_sig)))
         if priors.increments:
             self._add_gnss_increments(graph, free, free_set, priors)
+        if priors.walk is not None:
+            self._add_gnss_walk(graph, values, free, free_set, priors.walk)
         if priors.relative_attitude_sigma_deg > 0:
             self._add_relative_attitudes(graph, free, free_set, priors.relative_attitude_sigma_deg)
         noise = self._pixel_noise_wide if wide else self._pixel_noise
@@ -1234,6 +1248,84 @@ class Smoother:
                     at = self._cams[cj].pose.translation()
                     graph.add(gtsam.GPSFactor(X(ci), at + delta if cj < ci else at - delta,
                                               noise))
+
+    def _gnss_sigma(self, ci: int) -> np.ndarray:
+        """The per-image GNSS position sigma (3,) ENU: the fix's, scaled and floored."""
+        cfg = self.config
+        return np.maximum(self._cams[ci].prior.position_sigma_m * cfg.gnss_sigma_scale,
+                          cfg.gnss_sigma_min_m)
+
+    def _add_gnss_walk(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                       free: list[int], free_set: set[int],
+                       walk: tuple[float, float, float, float]) -> None:
+        """The GNSS error as states: each free image i gets a bias b_i (fix = position + b_i
+        + white noise), the biases of consecutive free images differ by a random walk of
+        ``rate x sqrt(dt)`` (bridging unaligned images between them), and a run of free
+        images starts either at a fixed neighbour's bias (a tile of the block) or from one
+        prior of the fix's own sigma (the offset). So the GNSS holds the block's shape as far
+        as its error is correlated, and no further.
+
+        With native factors only (a Python CustomFactor made each LM iteration 5x slower):
+        the state is the Pose3 G(i) = (I, fix_i - b_i), the position the GNSS says without its
+        white noise, its rotation pinned at the identity. ``between(G(i), X(i))`` is then the
+        white noise (compared with zero in the camera's current frame: x, y ~ horizontal, z ~
+        down for a nadir camera) and ``between(G(i-1), G(i))`` the fixes' difference minus
+        the bias step. Both levers are short (decimetres, one image step), so the pin (1e-4
+        rad) absorbs nothing. Huber on both: a GNSS glitch or a jump after an outage is
+        outvoted by the tie points."""
+        white_h, white_up, rate_h, rate_up = walk
+        huber = gtsam.noiseModel.mEstimator.Huber.Create(1.345)
+        pin = gtsam.noiseModel.Isotropic.Sigma(3, 1e-4)
+        fix_noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([100.0, 100.0, 100.0, white_h, white_h, white_up])))
+        rate = np.array([rate_h, rate_h, rate_up])
+        cams = self._cams
+
+        def step_noise(a: int, b: int) -> gtsam.noiseModel.Base:
+            dt_s = max(abs(cams[b].stamp_ns - cams[a].stamp_ns) * 1e-9, 1e-3)
+            return gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(
+                np.concatenate([[1.0, 1.0, 1.0], rate * math.sqrt(dt_s)])))
+
+        def fix(ci: int) -> np.ndarray:
+            return cams[ci].prior.pose.position_enu_m
+
+        def step(a: int, b: int) -> None:
+            graph.add(gtsam.BetweenFactorPose3(G(a), G(b), gtsam.Pose3(gtsam.Rot3(),
+                                                                         fix(b) - fix(a)),
+                                               step_noise(a, b)))
+
+        def anchor(ci: int, cj: int) -> bool:
+            """A prior on G(ci) at the bias of the fixed image cj, if cj has one."""
+            if not 0 <= cj < len(cams) or cj in free_set:
+                return False
+            if not cams[cj].aligned or cams[cj].gnss_bias is None:
+                return False
+            graph.add(gtsam.PriorFactorPose3(
+                G(ci), gtsam.Pose3(gtsam.Rot3(), fix(ci) - cams[cj].gnss_bias),
+                step_noise(ci, cj)))
+            return True
+
+        previous: int | None = None
+        for ci in free:
+            cam = cams[ci]
+            # The start: the bias of the last walk solve, else the fix's offset from the pose.
+            at = fix(ci) - cam.gnss_bias if cam.gnss_bias is not None else cam.pose.translation()
+            values.insert(G(ci), gtsam.Pose3(gtsam.Rot3(), at))
+            graph.add(gtsam.PoseRotationPrior3D(G(ci), gtsam.Rot3(), pin))
+            graph.add(gtsam.BetweenFactorPose3(
+                G(ci), X(ci), gtsam.Pose3(cam.pose.rotation(), np.zeros(3)), fix_noise))
+            if previous is not None and previous == ci - 1:
+                step(previous, ci)
+            elif not anchor(ci, ci - 1):
+                if previous is not None:
+                    step(previous, ci)
+                else:
+                    graph.add(gtsam.PriorFactorPose3(
+                        G(ci), gtsam.Pose3(gtsam.Rot3(), fix(ci)),
+                        gtsam.noiseModel.Diagonal.Sigmas(
+                            np.concatenate([[1.0, 1.0, 1.0], self._gnss_sigma(ci)]))))
+            anchor(ci, ci + 1)
+            previous = ci
 
     def _add_relative_attitudes(self, graph: gtsam.NonlinearFactorGraph, free: list[int],
                                 free_set: set[int], sigma_deg: float) -> None:
@@ -1316,6 +1408,9 @@ class Smoother:
         for ci in free:
             if result.exists(X(ci)):
                 self._cams[ci].pose = result.atPose3(X(ci))
+            if result.exists(G(ci)):
+                self._cams[ci].gnss_bias = (self._cams[ci].prior.pose.position_enu_m
+                                            - result.atPose3(G(ci)).translation())
         for tid in {tid for tid, _ in used}:
             if result.exists(L(tid)):
                 self._tracks[tid].point = result.atPoint3(L(tid))

@@ -420,8 +420,10 @@ def test_split_pairs_groups_each_track_without_a_split_pair_inside():
 def test_an_unaligned_image_is_predicted_from_its_priors_and_the_block_around_it():
     # One image of the synthetic survey has no tie points: it keeps its prior, whose GNSS
     # carries the survey's common offset (metres), and is not aligned. Its predicted pose
-    # takes the block's local offset from the GNSS and attitude bias instead.
-    survey = make_survey(strips=2, per_strip=25, turn_images=0, outlier_fraction=0.0, seed=5)
+    # takes the block's local offset from the GNSS and attitude bias instead (the attitude
+    # priors carry a common 2 deg bias beside their 1 deg of white noise).
+    survey = make_survey(strips=2, per_strip=25, turn_images=0, outlier_fraction=0.0,
+                         attitude_bias_deg=2.0, seed=5)
     config = SmootherConfig(pixel_sigma_px=0.5, refine_relative_attitude_sigma_deg=1.5)
     lost = survey.images[10].stamp_ns
     sm = Smoother(config)

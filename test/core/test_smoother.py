@@ -156,9 +156,10 @@ def test_smoother_config_names_the_bad_field():
 
 def test_the_global_lm_stops_at_its_relative_tolerance(run, survey):
     """``global_relative_error_tol``: the block's soft modes lower the cost by little per LM
-    iteration, so the stopping rule decides how near the optimum the refinement ends: at 1e-6
-    within a millimetre of LM run to 1e-12, at the default (1e-4) millimetres off (1.7 mm here
-    with the GNSS increments across the turn, 4 mm without; the default stays until the
+    iteration, so the stopping rule decides how near the optimum the refinement ends: at 1e-8
+    within a millimetre of LM run to 1e-12, at the default (1e-4) millimetres off (3.6 mm here
+    with the GNSS walk, 1.7 mm with the increments across the turn, 4 mm without; with the walk
+    1e-6 stops as far off as 1e-4, with the increments 0.2 mm off; the default stays until the
     pipeline's cuts are judged on converged blocks, see config)."""
     def refined(tol):
         sm = Smoother(dataclasses.replace(CONFIG, global_relative_error_tol=tol,
@@ -167,7 +168,7 @@ def test_the_global_lm_stops_at_its_relative_tolerance(run, survey):
         sm.refine()
         return np.array([e.pose.position_enu_m for e in sm.camera_estimates()])
 
-    converged, tight = refined(1e-12), refined(1e-6)
+    converged, tight = refined(1e-12), refined(1e-8)
     default = np.array([e.pose.position_enu_m for e in run[0].camera_estimates()])
     assert np.abs(tight - converged).max() < 1e-3, np.abs(tight - converged).max()
     assert np.abs(default - converged).max() > 1e-3, np.abs(default - converged).max()
@@ -401,6 +402,67 @@ def test_the_refinements_gnss_increments_cross_the_turns_unless_limited(solved):
 
     assert factors(sm.config.refine_gnss_increment_max_turn_deg) == len(consecutive)
     assert factors(10.0) == len(consecutive) - len(turning)
+
+
+def test_the_refinements_gnss_walk_holds_the_shape_as_far_as_the_error_is_correlated(solved):
+    """``refine_gnss_model`` 'walk': one bias state per image (the fix minus the bias, its
+    rotation pinned, compared with the position), a random-walk step between consecutive
+    biases and one prior of the fix's sigma on the first. A common shift with the biases
+    following it costs only that prior; a strip moved against the fixes, or a bias jump
+    between two images, costs the white sigma or the step; a tile's runs start at their fixed
+    neighbours' biases."""
+    sm = solved
+    assert sm.config.refine_gnss_model == 'walk'
+    assert all(cam.gnss_bias is not None for cam in sm._cams)  # written back by refine()
+    n = len(sm._cams)
+    free = list(range(n))
+    walk = (0.15, 0.25, 0.05, 0.08)
+
+    def build(free, values):
+        graph = gtsam.NonlinearFactorGraph()
+        sm._add_gnss_walk(graph, values, free, set(free), walk)
+        return graph
+
+    def state(shift_m, bias_m):
+        v = gtsam.Values()
+        for i, cam in enumerate(sm._cams):
+            prior = cam.prior.pose
+            v.insert(gtsam.symbol('x', i), gtsam.Pose3(gtsam.Rot3(prior.enu_from_optical),
+                                                       prior.position_enu_m + shift_m(i)))
+            v.insert(gtsam.symbol('g', i), gtsam.Pose3(gtsam.Rot3(),
+                                                       prior.position_enu_m - bias_m(i)))
+        return v
+
+    init = gtsam.Values()
+    for i, cam in enumerate(sm._cams):
+        init.insert(gtsam.symbol('x', i), gtsam.Pose3(gtsam.Rot3(cam.prior.pose.enu_from_optical),
+                                                      cam.prior.pose.position_enu_m))
+    graph = build(free, init)
+    assert graph.size() == 3 * n  # pin and fix per image, n - 1 steps, one prior
+    zero = np.zeros(3)
+    assert graph.error(state(lambda i: zero, lambda i: zero)) < 1e-4  # rotations: 100 rad
+    common = np.array([1.0, -0.8, 0.5])
+    assert graph.error(state(lambda i: common, lambda i: -common)) < 0.5  # the prior alone
+    half = n // 2
+    side = np.array([0.3, 0.0, 0.0])
+    moved = graph.error(state(lambda i: side * (i >= half), lambda i: zero))
+    jumped = graph.error(state(lambda i: side * (i >= half), lambda i: -side * (i >= half)))
+    drifted = graph.error(state(lambda i: side * i / n, lambda i: -side * i / n))
+    assert moved > 10.0 and jumped > 5.0 and drifted < 0.2 * jumped
+
+    lo, hi = 3, n - 3
+    tile = list(range(lo, hi))
+    tiled = gtsam.Values()
+    for i in tile:
+        tiled.insert(gtsam.symbol('x', i), init.atPose3(gtsam.symbol('x', i)))
+    graph = build(tile, tiled)
+    priors = [graph.at(k) for k in range(graph.size())
+              if isinstance(graph.at(k), gtsam.PriorFactorPose3)]
+    assert len(priors) == 2  # at images lo - 1 and hi, not the fix's sigma
+    fixes = {gtsam.symbol('g', i): sm._cams[i].prior.pose.position_enu_m for i in tile}
+    anchored = np.sort([sm._cams[lo - 1].gnss_bias, sm._cams[hi].gnss_bias], axis=0)
+    got = np.sort([fixes[f.keys()[0]] - f.prior().translation() for f in priors], axis=0)
+    assert np.allclose(got, anchored, atol=1e-9)
 
 
 def test_global_solve_keeps_to_its_observation_budget_with_a_share_for_every_image(survey):
