@@ -564,10 +564,11 @@ class SmootherConfig:
     refine_gnss_increment_max_turn_deg: float = 180.0
     # ... or (refine_gnss_model 'walk') the GNSS error as states: a bias per image that wanders
     # as a random walk between consecutive images (sigma = rate x sqrt(seconds)), the fix =
-    # position + bias + white noise, one prior of the fix's own sigma on the first bias
-    # (Smoother._add_gnss_walk). The increments treat each step's white noise as independent
-    # and sum to a random walk of 0.2 m per image; the per-image 1.5 m priors, independent,
-    # average to a datum and a shape over a strip that the wander does not have. The walk
+    # position + bias + white noise, the biases' mean held to zero at the fix's own sigma
+    # (the datum is the fixes' mean; Smoother._add_gnss_walk). The increments treat each
+    # step's white noise as independent and sum to a random walk of 0.2 m per image; the
+    # per-image 1.5 m priors, independent, average to a shape over a strip that the wander
+    # does not have. The walk
     # holds the shape over tens of seconds (0.3-0.5 m over a minute) and lets it go over
     # minutes. Its defaults are about twice the simulator's receiver (white 0.08/0.15 m,
     # wander 0.25/0.45 m over 180 s: 0.026/0.047 m per sqrt(s)).

@@ -1160,9 +1160,10 @@ class Smoother:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         free_set = set(free)
+        shift = self._walk_datum_shift(free_set) if priors.walk is not None else np.zeros(3)
         for ci in free:
             cam = self._cams[ci]
-            values.insert(X(ci), cam.pose)
+            values.insert(X(ci), gtsam.Pose3(cam.pose.rotation(), cam.pose.translation() + shift))
             if priors.walk is None:
                 graph.add(gtsam.GPSFactor(X(ci), cam.prior.pose.position_enu_m,
                                           gtsam.noiseModel.Diagonal.Sigmas(self._gnss_sigma(ci))))
@@ -1185,8 +1186,8 @@ class Smoother:
                    if a and (ci in free_set or self._cams[ci].aligned)]
             if len(obs) < 2:
                 continue
-            values.insert(L(tid), t.point)
-            graph.add(gtsam.PriorFactorPoint3(L(tid), t.point, self._landmark_noise))
+            values.insert(L(tid), t.point + shift)
+            graph.add(gtsam.PriorFactorPoint3(L(tid), t.point + shift, self._landmark_noise))
             for k, ci in obs:
                 if ci in free_set:
                     graph.add(gtsam.GenericProjectionFactorCal3_S2(
@@ -1255,15 +1256,31 @@ class Smoother:
         return np.maximum(self._cams[ci].prior.position_sigma_m * cfg.gnss_sigma_scale,
                           cfg.gnss_sigma_min_m)
 
+    def _walk_datum_shift(self, free_set: set[int]) -> np.ndarray:
+        """Where a walk solve of the whole block starts: moved by the fixes' mean offset from
+        the positions, the datum the walk's spread prior holds. That prior is as weak as the
+        offset is unknown (metres), and LM, stopping at a relative cost decrease of 1e-4, does
+        not move a block of thousands of tie points there by itself: a synthetic block stayed
+        1.6 m off the fixes' mean. Zero for a tile (its runs start at fixed neighbours)."""
+        if not free_set or any(c.aligned and ci not in free_set
+                               for ci, c in enumerate(self._cams)):
+            return np.zeros(3)
+        return np.mean([self._cams[ci].prior.pose.position_enu_m
+                        - self._cams[ci].pose.translation() for ci in free_set], axis=0)
+
     def _add_gnss_walk(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
                        free: list[int], free_set: set[int],
                        walk: tuple[float, float, float, float]) -> None:
         """The GNSS error as states: each free image i gets a bias b_i (fix = position + b_i
         + white noise), the biases of consecutive free images differ by a random walk of
         ``rate x sqrt(dt)`` (bridging unaligned images between them), and a run of free
-        images starts either at a fixed neighbour's bias (a tile of the block) or from one
-        prior of the fix's own sigma (the offset). So the GNSS holds the block's shape as far
-        as its error is correlated, and no further.
+        images starts at a fixed neighbour's bias where it has one (a tile of the block). So
+        the GNSS holds the block's shape as far as its error is correlated, and no further.
+        A random walk has no mean: the datum is the biases' mean held to zero at the fix's own
+        sigma (the offset), spread as a prior of sigma x sqrt(n) on each of the n biases, so
+        it is the fixes' mean (one prior on the first bias put it at the first fix: absolute
+        errors worse than the raw GNSS) and no image is held on its own (per-image priors of
+        the fix's sigma bent the shape: dense 1000's rotation 0.120 -> 0.167 deg).
 
         With native factors only (a Python CustomFactor made each LM iteration 5x slower):
         the state is the Pose3 G(i) = (I, fix_i - b_i), the position the GNSS says without its
@@ -1280,6 +1297,7 @@ class Smoother:
             np.array([100.0, 100.0, 100.0, white_h, white_h, white_up])))
         rate = np.array([rate_h, rate_h, rate_up])
         cams = self._cams
+        spread = math.sqrt(len(free))
 
         def step_noise(a: int, b: int) -> gtsam.noiseModel.Base:
             dt_s = max(abs(cams[b].stamp_ns - cams[a].stamp_ns) * 1e-9, 1e-3)
@@ -1308,22 +1326,17 @@ class Smoother:
         previous: int | None = None
         for ci in free:
             cam = cams[ci]
-            # The start: the bias of the last walk solve, else the fix's offset from the pose.
-            at = fix(ci) - cam.gnss_bias if cam.gnss_bias is not None else cam.pose.translation()
-            values.insert(G(ci), gtsam.Pose3(gtsam.Rot3(), at))
+            values.insert(G(ci), gtsam.Pose3(gtsam.Rot3(), values.atPose3(X(ci)).translation()))
             graph.add(gtsam.PoseRotationPrior3D(G(ci), gtsam.Rot3(), pin))
             graph.add(gtsam.BetweenFactorPose3(
                 G(ci), X(ci), gtsam.Pose3(cam.pose.rotation(), np.zeros(3)), fix_noise))
+            graph.add(gtsam.PriorFactorPose3(
+                G(ci), gtsam.Pose3(gtsam.Rot3(), fix(ci)), gtsam.noiseModel.Diagonal.Sigmas(
+                    np.concatenate([[1.0, 1.0, 1.0], self._gnss_sigma(ci) * spread]))))
             if previous is not None and previous == ci - 1:
                 step(previous, ci)
-            elif not anchor(ci, ci - 1):
-                if previous is not None:
-                    step(previous, ci)
-                else:
-                    graph.add(gtsam.PriorFactorPose3(
-                        G(ci), gtsam.Pose3(gtsam.Rot3(), fix(ci)),
-                        gtsam.noiseModel.Diagonal.Sigmas(
-                            np.concatenate([[1.0, 1.0, 1.0], self._gnss_sigma(ci)]))))
+            elif not anchor(ci, ci - 1) and previous is not None:
+                step(previous, ci)  # across unaligned images
             anchor(ci, ci + 1)
             previous = ci
 

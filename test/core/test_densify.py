@@ -443,7 +443,9 @@ def test_an_unaligned_image_is_predicted_from_its_priors_and_the_block_around_it
     # The attitude: the block removed the priors' slow bias; the prediction takes it off too.
     rot = {name: rotation_angle_deg(pose.enu_from_optical, im.truth.enu_from_optical)
            for name, pose in (('prior', im.prior.pose), ('predicted', predicted[lost]))}
-    assert pred_err < prior_err and pred_err < 0.3, (prior_err, pred_err)
+    # The block's datum is the fixes' mean (the GNSS walk), so the prior already sits at the
+    # block's offset here: the prediction must not move it off (the attitude it must fix).
+    assert pred_err < prior_err + 0.01 and pred_err < 0.3, (prior_err, pred_err)
     assert rot['predicted'] < rot['prior'], rot
 
 

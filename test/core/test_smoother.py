@@ -407,13 +407,16 @@ def test_the_refinements_gnss_increments_cross_the_turns_unless_limited(solved):
 def test_the_refinements_gnss_walk_holds_the_shape_as_far_as_the_error_is_correlated(solved):
     """``refine_gnss_model`` 'walk': one bias state per image (the fix minus the bias, its
     rotation pinned, compared with the position), a random-walk step between consecutive
-    biases and one prior of the fix's sigma on the first. A common shift with the biases
-    following it costs only that prior; a strip moved against the fixes, or a bias jump
+    biases, and their mean held to zero at the fix's sigma (a share on each: the datum is the
+    fixes' mean). A common shift with the biases following it costs only that datum; a strip
+    moved against the fixes, or a bias jump
     between two images, costs the white sigma or the step; a tile's runs start at their fixed
     neighbours' biases."""
     sm = solved
     assert sm.config.refine_gnss_model == 'walk'
     assert all(cam.gnss_bias is not None for cam in sm._cams)  # written back by refine()
+    biases = np.array([cam.gnss_bias for cam in sm._cams])
+    assert np.abs(biases.mean(axis=0)).max() < 0.005 < 0.01 < np.abs(biases).max()
     n = len(sm._cams)
     free = list(range(n))
     walk = (0.15, 0.25, 0.05, 0.08)
@@ -438,11 +441,11 @@ def test_the_refinements_gnss_walk_holds_the_shape_as_far_as_the_error_is_correl
         init.insert(gtsam.symbol('x', i), gtsam.Pose3(gtsam.Rot3(cam.prior.pose.enu_from_optical),
                                                       cam.prior.pose.position_enu_m))
     graph = build(free, init)
-    assert graph.size() == 3 * n  # pin and fix per image, n - 1 steps, one prior
+    assert graph.size() == 4 * n - 1  # pin, fix and datum share per image, n - 1 steps
     zero = np.zeros(3)
     assert graph.error(state(lambda i: zero, lambda i: zero)) < 1e-4  # rotations: 100 rad
     common = np.array([1.0, -0.8, 0.5])
-    assert graph.error(state(lambda i: common, lambda i: -common)) < 0.5  # the prior alone
+    assert graph.error(state(lambda i: common, lambda i: -common)) < 0.5  # the datum alone
     half = n // 2
     side = np.array([0.3, 0.0, 0.0])
     moved = graph.error(state(lambda i: side * (i >= half), lambda i: zero))
@@ -458,10 +461,13 @@ def test_the_refinements_gnss_walk_holds_the_shape_as_far_as_the_error_is_correl
     graph = build(tile, tiled)
     priors = [graph.at(k) for k in range(graph.size())
               if isinstance(graph.at(k), gtsam.PriorFactorPose3)]
-    assert len(priors) == 2  # at images lo - 1 and hi, not the fix's sigma
+    anchors = [f for f in priors if not np.allclose(
+        f.prior().translation(), sm._cams[gtsam.Symbol(f.keys()[0]).index()].prior.pose
+        .position_enu_m)]
+    assert len(priors) == len(tile) + 2  # the datum's shares, and at images lo - 1 and hi
     fixes = {gtsam.symbol('g', i): sm._cams[i].prior.pose.position_enu_m for i in tile}
     anchored = np.sort([sm._cams[lo - 1].gnss_bias, sm._cams[hi].gnss_bias], axis=0)
-    got = np.sort([fixes[f.keys()[0]] - f.prior().translation() for f in priors], axis=0)
+    got = np.sort([fixes[f.keys()[0]] - f.prior().translation() for f in anchors], axis=0)
     assert np.allclose(got, anchored, atol=1e-9)
 
 
