@@ -568,10 +568,9 @@ class SmootherConfig:
     # (the datum is the fixes' mean; Smoother._add_gnss_walk). The increments treat each
     # step's white noise as independent and sum to a random walk of 0.2 m per image; the
     # per-image 1.5 m priors, independent, average to a shape over a strip that the wander
-    # does not have. The walk
-    # holds the shape over tens of seconds (0.3-0.5 m over a minute) and lets it go over
-    # minutes. Its defaults are about twice the simulator's receiver (white 0.08/0.15 m,
-    # wander 0.25/0.45 m over 180 s: 0.026/0.047 m per sqrt(s)).
+    # does not have. The walk holds the shape over tens of seconds (0.3-0.5 m over a minute)
+    # and lets it go over minutes. Its defaults are about twice the simulator's receiver
+    # (white 0.08/0.15 m, wander 0.25/0.45 m over 180 s: 0.026/0.047 m per sqrt(s)).
     refine_gnss_model: str = 'walk'  # 'walk' or 'increments' (the refinement's GNSS terms)
     refine_gnss_white_sigma_m: float = 0.15  # east/north, per fix
     refine_gnss_white_sigma_up_m: float = 0.25  # up

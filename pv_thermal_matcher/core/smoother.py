@@ -1160,10 +1160,13 @@ class Smoother:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         free_set = set(free)
-        shift = self._walk_datum_shift(free_set) if priors.walk is not None else np.zeros(3)
+        # A walk solve of the whole block starts at the fixes' mean; the windows (the hot
+        # path) and every other solve start where the block is.
+        shift = self._walk_datum_shift(free_set) if priors.walk is not None else None
         for ci in free:
             cam = self._cams[ci]
-            values.insert(X(ci), gtsam.Pose3(cam.pose.rotation(), cam.pose.translation() + shift))
+            values.insert(X(ci), cam.pose if shift is None else
+                          gtsam.Pose3(cam.pose.rotation(), cam.pose.translation() + shift))
             if priors.walk is None:
                 graph.add(gtsam.GPSFactor(X(ci), cam.prior.pose.position_enu_m,
                                           gtsam.noiseModel.Diagonal.Sigmas(self._gnss_sigma(ci))))
@@ -1186,8 +1189,9 @@ class Smoother:
                    if a and (ci in free_set or self._cams[ci].aligned)]
             if len(obs) < 2:
                 continue
-            values.insert(L(tid), t.point + shift)
-            graph.add(gtsam.PriorFactorPoint3(L(tid), t.point + shift, self._landmark_noise))
+            point = t.point if shift is None else t.point + shift
+            values.insert(L(tid), point)
+            graph.add(gtsam.PriorFactorPoint3(L(tid), point, self._landmark_noise))
             for k, ci in obs:
                 if ci in free_set:
                     graph.add(gtsam.GenericProjectionFactorCal3_S2(
@@ -1256,15 +1260,15 @@ class Smoother:
         return np.maximum(self._cams[ci].prior.position_sigma_m * cfg.gnss_sigma_scale,
                           cfg.gnss_sigma_min_m)
 
-    def _walk_datum_shift(self, free_set: set[int]) -> np.ndarray:
+    def _walk_datum_shift(self, free_set: set[int]) -> np.ndarray | None:
         """Where a walk solve of the whole block starts: moved by the fixes' mean offset from
         the positions, the datum the walk's spread prior holds. That prior is as weak as the
         offset is unknown (metres), and LM, stopping at a relative cost decrease of 1e-4, does
         not move a block of thousands of tie points there by itself: a synthetic block stayed
-        1.6 m off the fixes' mean. Zero for a tile (its runs start at fixed neighbours)."""
+        1.6 m off the fixes' mean. None for a tile (its runs start at fixed neighbours)."""
         if not free_set or any(c.aligned and ci not in free_set
                                for ci, c in enumerate(self._cams)):
-            return np.zeros(3)
+            return None
         return np.mean([self._cams[ci].prior.pose.position_enu_m
                         - self._cams[ci].pose.translation() for ci in free_set], axis=0)
 
@@ -1333,8 +1337,8 @@ class Smoother:
             graph.add(gtsam.PriorFactorPose3(
                 G(ci), gtsam.Pose3(gtsam.Rot3(), fix(ci)), gtsam.noiseModel.Diagonal.Sigmas(
                     np.concatenate([[1.0, 1.0, 1.0], self._gnss_sigma(ci) * spread]))))
-            if previous is not None and previous == ci - 1:
-                step(previous, ci)
+            if previous == ci - 1:
+                step(ci - 1, ci)
             elif not anchor(ci, ci - 1) and previous is not None:
                 step(previous, ci)  # across unaligned images
             anchor(ci, ci + 1)
