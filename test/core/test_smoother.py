@@ -152,6 +152,10 @@ def test_smoother_config_names_the_bad_field():
         SmootherConfig(window_images=0)
     with pytest.raises(ConfigError, match='pixel_sigma_px'):
         SmootherConfig(pixel_sigma_px=-1.0)
+    with pytest.raises(ConfigError, match='refine_gnss_model'):
+        SmootherConfig(refine_gnss_model='kalman')
+    with pytest.raises(ConfigError, match='refine_gnss_walk_m_per_sqrt_s'):
+        SmootherConfig(refine_gnss_walk_m_per_sqrt_s=0.0)
 
 
 def test_the_global_lm_stops_at_its_relative_tolerance(run, survey):
