@@ -293,6 +293,8 @@ matcher_node:
     densify.unaligned_when_gated: true
     # a pair sharing more tracks than this was matched already
     densify.shared_tracks_max: 5
+    # densify.pass_rounds (int; see PipelineConfig)
+    densify.pass_rounds: 1
     # new pairs of one image at most, best overlap first
     densify.pairs_per_image_max: 4
     # block minus GNSS, b relative to a, east/north at most

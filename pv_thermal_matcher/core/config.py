@@ -795,6 +795,15 @@ class DensifyConfig:
     # Pairs: overlap >= delta_3 (footprints from the refined poses at each image's tie height),
     # as in the first pass, and not matched there.
     shared_tracks_max: int = 5  # a pair sharing more tracks than this was matched already
+    # The pass in rounds: the first pass ties adjacent strips only by their shared turn (where
+    # the window held both), so the block's error between them grows towards their far ends,
+    # where it follows the GNSS's wander (3758-image survey: half a module off, and those
+    # pairs matched the repetition). Round k of n matches the planned pairs flown closest in
+    # time (the shortest 1/(n-k+1) of the gaps between their two images, of the pairs planned
+    # now), links them and refines the block before the next round plans again from it: each
+    # strip pair is tied from its turn outward. Pairs linked share tracks and are not planned
+    # again. 1: one pass.
+    pass_rounds: int = 1
     pairs_per_image_max: int = 4  # new pairs of one image at most, best overlap first
     # ... and where the block's relative position of the two images agrees with the GNSS's:
     # GNSS error is mostly a common offset and a slow wander (decimetres between strips), a
@@ -867,6 +876,7 @@ class DensifyConfig:
         check_range(self, 'split_pair_factor', 0.0, 1000.0)
         check_range(self, 'split_pair_gap_s', 0.0, 10**6)
         check_range(self, 'shared_tracks_max', 0, 10**6)
+        check_range(self, 'pass_rounds', 1, 100)
         check_range(self, 'pairs_per_image_max', 0, 1000)
         check_range(self, 'gnss_relative_max_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'relative_position_sigma_m', 0.0, 100.0, low_open=True)

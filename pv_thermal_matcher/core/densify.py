@@ -49,7 +49,7 @@ from __future__ import annotations
 import bisect
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -96,6 +96,7 @@ class DensifyStats:
     images_described: int = 0
     errors: int = 0  # images or pairs that failed (counted, skipped)
     time_s: float = 0.0
+    rounds: int = 0  # rounds of the pass that ran (pass_rounds)
     skipped: str = ''  # why the pass did not run (the block too far from the GNSS)
 
     @property
@@ -106,6 +107,29 @@ class DensifyStats:
 
     def as_dict(self) -> dict[str, float | str]:
         return dict(self.__dict__)
+
+    def add_round(self, other: DensifyStats) -> None:
+        """Add a later round's counts (``DensifyConfig.pass_rounds``) to these."""
+        for name, value in other.__dict__.items():
+            if name == 'skipped':
+                if value:
+                    self.skipped = f'{self.skipped}; {value}' if self.skipped else value
+            elif name == 'split_limit_m':
+                self.split_limit_m = self.split_limit_m or value
+            else:
+                setattr(self, name, getattr(self, name) + value)
+
+
+@dataclass
+class PassRounds:
+    """What the rounds of one pass share (``DensifyConfig.pass_rounds``): the pairs new before
+    the pass (sharing at most ``shared_tracks_max`` tracks then: a pair tied by an earlier
+    round's merges is still new) and the pairs the rounds linked so far (not planned again,
+    and counted in their images' ``pairs_per_image_max``)."""
+
+    fresh: set[tuple[int, int]] | None = None  # None until a round planned
+    linked: set[tuple[int, int]] = field(default_factory=set)
+    done: int = 0  # rounds started
 
 
 @dataclass(frozen=True)
@@ -327,8 +351,12 @@ def _agrees_with_gnss(smoother: Smoother, poses: Mapping[int, CameraPose], a: in
 
 def plan_pairs(smoother: Smoother, poses: Mapping[int, CameraPose],
                surfaces: Mapping[int, _Surface], config: DensifyConfig,
-               overlap_min: float) -> list[tuple[int, int, float]]:
-    """The pairs to match: (earlier stamp, later stamp, overlap), in the later image's order."""
+               overlap_min: float, rounds: PassRounds | None = None
+               ) -> list[tuple[int, int, float]]:
+    """The pairs to match: (earlier stamp, later stamp, overlap), in the later image's order;
+    ``rounds``: the pass's rounds so far (:class:`PassRounds`, updated in the first)."""
+    first = rounds is None or rounds.fresh is None
+    fresh: set[tuple[int, int]] = set()
     stamps = sorted(poses)
     prints, centres, radii, keep = [], [], [], []
     for s in stamps:
@@ -341,6 +369,8 @@ def plan_pairs(smoother: Smoother, poses: Mapping[int, CameraPose],
         radii.append(float(np.max(np.linalg.norm(fp - c, axis=1))))
         keep.append(s)
     if not keep:
+        if rounds is not None and first:
+            rounds.fresh = fresh
         return []
     centres_m, radii_m = np.array(centres), np.array(radii)
     scored = []
@@ -348,12 +378,24 @@ def plan_pairs(smoother: Smoother, poses: Mapping[int, CameraPose],
         d = np.linalg.norm(centres_m[i + 1:] - centres_m[i], axis=1)
         for j in np.nonzero(d < radii_m[i + 1:] + radii_m[i])[0] + i + 1:
             overlap = footprint_overlap(prints[i], prints[j])
-            if overlap >= overlap_min and \
-                    smoother.shared_tracks(keep[i], keep[j]) <= config.shared_tracks_max and \
-                    _agrees_with_gnss(smoother, poses, keep[i], keep[j], config):
+            if overlap < overlap_min:
+                continue
+            pair = (keep[i], keep[j])
+            if first:
+                if smoother.shared_tracks(*pair) > config.shared_tracks_max:
+                    continue
+                fresh.add(pair)
+            elif pair not in rounds.fresh or pair in rounds.linked:
+                continue
+            if _agrees_with_gnss(smoother, poses, keep[i], keep[j], config):
                 scored.append((keep[i], keep[j], overlap))
+    if rounds is not None and first:
+        rounds.fresh = fresh
     scored.sort(key=lambda p: (-p[2], p[0], p[1]))
     per_image: dict[int, int] = {}
+    for pair in () if rounds is None else rounds.linked:
+        for s in pair:
+            per_image[s] = per_image.get(s, 0) + 1
     chosen = []
     for a, b, overlap in scored:
         if per_image.get(a, 0) < config.pairs_per_image_max and \
@@ -363,6 +405,19 @@ def plan_pairs(smoother: Smoother, poses: Mapping[int, CameraPose],
             per_image[b] = per_image.get(b, 0) + 1
     chosen.sort(key=lambda p: (p[1], p[0]))
     return chosen
+
+
+def closest_in_time(pairs: list[tuple[int, int, float]], share: float,
+                    always: Iterable[int] = ()) -> list[tuple[int, int, float]]:
+    """The ``share`` of the planned ``pairs`` (earlier stamp, later stamp, overlap) whose two
+    images were flown closest in time, in their order (ties at the limit all kept), and every
+    pair with an image of ``always``."""
+    if share >= 1.0 or not pairs:
+        return pairs
+    gaps = np.sort([b - a for a, b, _ in pairs])
+    limit = gaps[max(0, int(np.ceil(share * len(gaps))) - 1)]
+    keep = set(always)
+    return [p for p in pairs if p[1] - p[0] <= limit or p[0] in keep or p[1] in keep]
 
 
 def pass_frontend_config(frontend: FrontendConfig, config: DensifyConfig) -> FrontendConfig:
@@ -379,19 +434,30 @@ def pass_frontend_config(frontend: FrontendConfig, config: DensifyConfig) -> Fro
 def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
             config: DensifyConfig, *, turns: Mapping[int, bool], overlap_min: float,
             ground_height_m: float, clock: Callable[[], float] = time.perf_counter,
-            stats: DensifyStats | None = None, deviation_m: float | None = None
-            ) -> DensifyStats:
+            stats: DensifyStats | None = None, deviation_m: float | None = None,
+            share: float = 1.0, rounds: PassRounds | None = None) -> DensifyStats:
     """Run the second pass (module doc) on a refined ``smoother``; ``frontend`` is configured
     for refined predictions (its matching sigmas and search radii from ``config``), ``frames``
     are the survey's images again (other stamps are skipped), ``turns`` the strip-end turn
     flags of the first pass; ``stats``: the counts so far (a split before the pass);
     ``deviation_m``: the block's deviation from the GNSS to gate the matching on (default:
-    the block's now). Never raises for a bad image or pair: counted in ``errors``."""
+    the block's now). A round of the pass in rounds (``DensifyConfig.pass_rounds``, run by
+    the caller, which refines between them, ``rounds`` shared by them): ``share`` of the
+    planned pairs, those whose two images were flown closest in time; the runs are cut and
+    the unaligned images predicted in the first round only. Never raises for a bad image or
+    pair: counted in ``errors``."""
+    if not 0.0 < share <= 1.0:
+        raise ValueError(f'share must be in (0, 1], not {share}')
     t0 = clock()
     stats = DensifyStats() if stats is None else stats
-    runs = detached_runs(smoother, config) if config.detach_runs else []
+    stats.rounds += 1
+    first_round = rounds is None or rounds.done == 0
+    if rounds is not None:
+        rounds.done += 1
+    runs = detached_runs(smoother, config) if config.detach_runs and first_round else []
     moved = {stamp: pose for run in runs for stamp, pose in run.items()}
-    lost = unaligned_predictions(smoother, config) if config.match_unaligned else {}
+    lost = unaligned_predictions(smoother, config) \
+        if config.match_unaligned and first_round else {}
     if moved or lost:
         # An unaligned image's own observations were all rejected or never triangulated:
         # cut too, so the next refinement does not judge them again.
@@ -416,9 +482,11 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     poses.update(moved)  # a detached image left with no track of its own is matched too
     fh = frontend.config.matching.feature_height_m
     surfaces = _surfaces(smoother, poses, fh, ground_height_m, config.ground_cell_m)
-    pairs = plan_pairs(smoother, poses, surfaces, config, overlap_min)
+    pairs = plan_pairs(smoother, poses, surfaces, config, overlap_min, rounds)
     if gated:
         pairs = [p for p in pairs if p[0] in lost or p[1] in lost]
+    # The cut and predicted images are in this round only: all of their pairs are tried now.
+    pairs = closest_in_time(pairs, share, always=moved.keys())
     stats.candidate_pairs = len(pairs)
     partners: dict[int, list[int]] = {}
     last_use: dict[int, int] = {}
@@ -493,7 +561,8 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     for i, (m, agrees) in enumerate(zip(matched, _agree_with_neighbours(matched, order,
                                                                        config))):
         if agrees:
-            _link(smoother, m, config, stats)
+            if _link(smoother, m, config, stats) and rounds is not None:
+                rounds.linked.add((m.stamp_a, m.stamp_b))
         else:
             stats.rejected_consensus += 1
         for stamp in (m.stamp_a, m.stamp_b):
@@ -659,7 +728,8 @@ def _agree_with_neighbours(matched: list[_Matched], order: Mapping[int, int],
             for p in range(len(matched))]
 
 
-def _link(smoother: Smoother, m: _Matched, config: DensifyConfig, stats: DensifyStats) -> None:
+def _link(smoother: Smoother, m: _Matched, config: DensifyConfig, stats: DensifyStats) -> bool:
+    """Link a pair that passed the consensus; True when it was linked."""
     counts = smoother.link_pair(m.stamp_a, m.stamp_b, m.uv_a, m.uv_b, m.kinds,
                                 conflict_fraction_max=config.conflict_fraction_max,
                                 pair_shift_max_m=config.shift_max_m,
@@ -670,7 +740,7 @@ def _link(smoother: Smoother, m: _Matched, config: DensifyConfig, stats: Densify
             stats.rejected_shift += 1
         else:
             stats.rejected_conflicts += 1
-        return
+        return False
     stats.linked_pairs += 1
     stats.linked_ties += len(m.kinds)
     stats.new_tracks += counts.new
@@ -679,3 +749,4 @@ def _link(smoother: Smoother, m: _Matched, config: DensifyConfig, stats: Densify
     stats.conflicts += counts.conflicts
     stats.inconsistent += counts.inconsistent
     stats.raised += counts.raised
+    return True

@@ -27,6 +27,7 @@ from .config import (
 from .criteria import triangulate
 from .densify import (
     DensifyStats,
+    PassRounds,
     densify,
     detach_after_pass,
     deviation_after_cut,
@@ -423,10 +424,22 @@ class Pipeline:
                 up = self.smoother.refine(gnss_increments=False, tiles=False)
                 release_freed_memory()
             if second_pass:
-                self.densify_stats = self._densify(revisit(), stats, first_deviation_m)
-                if self.densify_stats.changed_block:
-                    up = self.smoother.refine(gnss_increments=False, tiles=False)
-                    release_freed_memory()
+                changed = False
+                rounds, shared = cfg.densify.pass_rounds, PassRounds()
+                for k in range(rounds):
+                    # Round k matches the closest 1/(rounds - k) of the pairs planned now.
+                    done = self._densify(revisit(), stats if k == 0 else DensifyStats(),
+                                         first_deviation_m if k == 0 else None,
+                                         share=1.0 / (rounds - k), rounds=shared)
+                    if k == 0:
+                        self.densify_stats = done
+                    else:
+                        self.densify_stats.add_round(done)
+                    if done.changed_block:
+                        changed = True
+                        up = self.smoother.refine(gnss_increments=False, tiles=False)
+                        release_freed_memory()
+                if changed:
                     up = self._cut_for_good(cfg.densify.detach_after_pass_rounds, up)
             elif cut_only:
                 stats.skipped = 'no second pass (only the cut of detached runs)'
@@ -460,12 +473,13 @@ class Pipeline:
         return up
 
     def _densify(self, frames: Iterable[Frame], stats: DensifyStats,
-                 deviation_m: float) -> DensifyStats:
-        """The second pass with a front end that predicts from the refined poses."""
+                 deviation_m: float | None, *, share: float, rounds: PassRounds
+                 ) -> DensifyStats:
+        """A round of the second pass with a front end that predicts from the refined poses."""
         dc, fc = self.config.densify, self.config.frontend
         frontend = Frontend(pass_frontend_config(fc, dc))
         turns = {s: st.strip_end_turn for s, st in self._stats.items()}
         ground = self._ground_height_m if self._ground_height_m is not None else 0.0
         return densify(self.smoother, frontend, frames, dc, turns=turns,
                        overlap_min=fc.criteria.footprint_overlap_min, ground_height_m=ground,
-                       stats=stats, deviation_m=deviation_m)
+                       stats=stats, deviation_m=deviation_m, share=share, rounds=rounds)

@@ -19,6 +19,7 @@ from pv_thermal_matcher.core.densify import (
     DensifyStats,
     _Matched,
     _unconfirmed_turns,
+    closest_in_time,
     densify,
     detach_after_pass,
     detached_runs,
@@ -116,11 +117,13 @@ def test_second_pass_keeps_every_image_aligned_and_the_block_as_good(runs, surve
     assert np.all(on <= off + 0.01), (on, off)
 
 
-def test_a_block_straying_from_the_gnss_guides_nothing(frames, runs):
-    # The same run with the block judged against a limit it cannot meet: counted, skipped,
-    # and the result is the first pass's.
-    pipe, final = _run(frames, True, block_gnss_deviation_max_m=1e-6)
+@pytest.mark.parametrize('rounds', [1, 2])
+def test_a_block_straying_from_the_gnss_guides_nothing(frames, runs, rounds):
+    # The same run with the block judged against a limit it cannot meet: counted, skipped
+    # (in every round), and the result is the first pass's.
+    pipe, final = _run(frames, True, block_gnss_deviation_max_m=1e-6, pass_rounds=rounds)
     assert 'strays' in pipe.densify_stats.skipped and pipe.densify_stats.linked_pairs == 0
+    assert pipe.densify_stats.rounds == rounds
     off = runs[False][1]
     assert len(final.tie_points) == len(off.tie_points)
 
@@ -137,6 +140,42 @@ def test_a_bad_image_in_the_second_reading_is_counted_not_raised(frames, runs):
     stats = pipe.densify_stats
     assert stats.errors > 0 and stats.linked_pairs < runs[True][0].densify_stats.linked_pairs
     assert all(c.aligned for c in final.cameras)
+
+
+def test_the_pass_in_rounds_takes_the_pairs_flown_closest_first():
+    pairs = [(0, 300, 0.6), (10, 40, 0.7), (20, 120, 0.5), (30, 60, 0.9), (50, 250, 0.8),
+             (70, 90, 0.6)]
+    # Gaps 300, 30, 100, 30, 200, 20: the shortest third is two pairs, and a tie at the limit
+    # is kept (the 30 s pairs).
+    assert closest_in_time(pairs, 1 / 3) == [(10, 40, 0.7), (30, 60, 0.9), (70, 90, 0.6)]
+    assert closest_in_time(pairs, 2 / 3) == [(10, 40, 0.7), (20, 120, 0.5), (30, 60, 0.9),
+                                           (70, 90, 0.6)]
+    assert closest_in_time(pairs, 1.0) == pairs and closest_in_time([], 0.5) == []
+    assert closest_in_time(pairs, 1e-9) == [(70, 90, 0.6)]  # at least one pair
+    # The images cut or predicted in the first round are in it only: all of their pairs.
+    assert closest_in_time(pairs, 1e-9, always={50}) == [(50, 250, 0.8), (70, 90, 0.6)]
+
+
+def test_a_pass_in_rounds_refines_between_them_and_ties_the_strips_as_well(frames, runs, survey):
+    pipe, final = _run(frames, True, pass_rounds=3)
+    stats, one = pipe.densify_stats, runs[True][0].densify_stats
+    assert stats.rounds == 3 and one.rounds == 1 and stats.errors == 0
+    # Each round plans again from the block the last one left; what one pass links, the
+    # rounds link too, and the truth says it is right.
+    assert stats.linked_pairs >= one.linked_pairs - 1 and stats.merged > 0
+    assert all(c.aligned for c in final.cameras)
+    metrics = tie_point_metrics(survey.truth, tie_rows(final.tie_points))
+    assert metrics['pair_precision_across_strips'] >= 0.995
+    errors = camera_errors(survey.truth, [c.stamp_ns for c in final.cameras],
+                           [c.pose for c in final.cameras])['position_rmse_helmert']
+    assert max(errors[k] for k in ('x_m', 'y_m', 'z_m')) < 0.05, errors
+
+
+def test_a_round_takes_a_share_in_0_to_1(frames, runs):
+    pipe = runs[True][0]
+    with pytest.raises(ValueError, match='share'):
+        densify(pipe.smoother, Frontend(FrontendConfig()), iter(frames), DensifyConfig(),
+                turns={}, overlap_min=0.5, ground_height_m=0.0, share=0.0)
 
 
 def test_without_the_images_again_there_is_no_second_pass(frames):
@@ -530,7 +569,7 @@ def test_a_pair_is_predicted_from_the_block_difference_of_the_pairs_matched_arou
                                               ('consensus_wide_images', -1),
                                               ('consensus_wide_tolerance_m', 0.0),
                                               ('track_images', -1), ('track_min_pairs', 0),
-                                              ('track_max_m', 0.0)])
+                                              ('track_max_m', 0.0), ('pass_rounds', 0)])
 def test_detach_settings_out_of_range_name_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         DensifyConfig(**{field: value})
