@@ -39,6 +39,11 @@ inside one module. This pass:
    predict both the roof and the ground, and the other surface matches one module off), and
    a pair contradicting the tracks is not linked.
 
+With ``pass_rounds`` n > 1 the caller runs steps 1-4 n times, refining between them: round k
+takes the planned pairs flown closest in time (:func:`closest_in_time`, the shortest
+1/(n-k+1) of the gaps), so adjacent strips are tied from their shared turn outward, each
+round predicted from the block the last one left (:class:`PassRounds`: what they share).
+
 The caller refines the block again afterwards (``Pipeline.finish``), then cuts loose for good
 the runs the refined block puts off the GNSS now (:func:`detach_after_pass`, the same detector),
 in rounds each followed by a refinement until one cuts nothing.
