@@ -114,15 +114,13 @@ class DensifyStats:
         return dict(self.__dict__)
 
     def add_round(self, other: DensifyStats) -> None:
-        """Add a later round's counts (``DensifyConfig.pass_rounds``) to these."""
+        """Add a later round's counts (``DensifyConfig.pass_rounds``) to these (a round cuts
+        and splits nothing: those fields stay the first's)."""
         for name, value in other.__dict__.items():
-            if name == 'skipped':
-                if value:
-                    self.skipped = f'{self.skipped}; {value}' if self.skipped else value
-            elif name == 'split_limit_m':
-                self.split_limit_m = self.split_limit_m or value
-            else:
+            if name != 'skipped':
                 setattr(self, name, getattr(self, name) + value)
+            elif value:
+                self.skipped = f'{self.skipped}; {value}' if self.skipped else value
 
 
 @dataclass
@@ -373,10 +371,6 @@ def plan_pairs(smoother: Smoother, poses: Mapping[int, CameraPose],
         centres.append(c)
         radii.append(float(np.max(np.linalg.norm(fp - c, axis=1))))
         keep.append(s)
-    if not keep:
-        if rounds is not None and first:
-            rounds.fresh = fresh
-        return []
     centres_m, radii_m = np.array(centres), np.array(radii)
     scored = []
     for i in range(len(keep)):
