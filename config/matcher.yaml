@@ -199,6 +199,16 @@ matcher_node:
     smoother.refine_gnss_walk_m_per_sqrt_s: 0.05
     # up
     smoother.refine_gnss_walk_up_m_per_sqrt_s: 0.08
+    # 'bias' or 'priors'
+    smoother.refine_attitude_model: 'bias'
+    # per image, each axis
+    smoother.refine_attitude_white_sigma_deg: 0.5
+    # roll and pitch (about east and north)
+    smoother.refine_attitude_bias_sigma_deg: 0.6
+    # yaw (about up)
+    smoother.refine_attitude_bias_sigma_yaw_deg: 1.6
+    # the bias's correlation time
+    smoother.refine_attitude_bias_tau_s: 300.0
     # windows
     smoother.attitude_sigma_scale: 1.0
     # global refinement

@@ -576,6 +576,18 @@ class SmootherConfig:
     refine_gnss_white_sigma_up_m: float = 0.25  # up
     refine_gnss_walk_m_per_sqrt_s: float = 0.05  # east/north bias wander per sqrt(second)
     refine_gnss_walk_up_m_per_sqrt_s: float = 0.08  # up
+    # ... and with the walk, the attitude error as states on the same ones ('bias'): the
+    # attitude sensor's bias, a first-order Gauss-Markov process in the world frame (sigma
+    # per axis, correlation time), plus white noise per image (Smoother._add_attitude_bias). The
+    # block's tilt is then held to the bias's mean instead of following the GNSS heights'
+    # wander between strips; 'priors': each image's attitude prior at
+    # refine_attitude_sigma_scale and the relative attitudes below. The defaults are about
+    # twice a gimbal IMU's (the simulator's: white 0.3 deg, bias 0.3/0.3/0.8 deg over 120 s).
+    refine_attitude_model: str = 'bias'  # 'bias' or 'priors'
+    refine_attitude_white_sigma_deg: float = 0.5  # per image, each axis
+    refine_attitude_bias_sigma_deg: float = 0.6  # roll and pitch (about east and north)
+    refine_attitude_bias_sigma_yaw_deg: float = 1.6  # yaw (about up)
+    refine_attitude_bias_tau_s: float = 300.0  # the bias's correlation time
     # Attitude errors are correlated too (a bias of ~1 deg over minutes): at the prior's own
     # sigma, hundreds of images pin the block's orientation to that bias in the global
     # refinement (118 images: 0.51 m absolute X error at 1x, 0.15 m at 20x, GNSS 0.11 m). A
@@ -671,6 +683,8 @@ class SmootherConfig:
                      'refine_gnss_increment_sigma_m', 'refine_gnss_increment_sigma_up_m',
                      'refine_gnss_white_sigma_m', 'refine_gnss_white_sigma_up_m',
                      'refine_gnss_walk_m_per_sqrt_s', 'refine_gnss_walk_up_m_per_sqrt_s',
+                     'refine_attitude_white_sigma_deg', 'refine_attitude_bias_sigma_deg',
+                     'refine_attitude_bias_sigma_yaw_deg', 'refine_attitude_bias_tau_s',
                      'gnss_increment_max_gap_s',
                      'attitude_sigma_min_deg', 'landmark_prior_sigma_m',
                      'max_triangulation_error_px', 'bootstrap_triangulation_error_px',
@@ -682,6 +696,11 @@ class SmootherConfig:
         check_range(self, 'refine_relative_attitude_sigma_deg', 0.0, 30.0)
         check_range(self, 'refine_gnss_increment_max_turn_deg', 0.0, 180.0)
         check_choice(self, 'refine_gnss_model', ('walk', 'increments'))
+        check_choice(self, 'refine_attitude_model', ('priors', 'bias'))
+        if self.refine_attitude_model == 'bias' and self.refine_gnss_model != 'walk':
+            msg = ("SmootherConfig.refine_attitude_model 'bias' needs refine_gnss_model "
+                   f"'walk' (its states), got {self.refine_gnss_model!r}")
+            raise ConfigError(msg)
         check_range(self, 'gnss_sigma_scale', 0.1, 100.0)
         check_range(self, 'attitude_sigma_scale', 0.1, 1000.0)
         check_range(self, 'refine_attitude_sigma_scale', 0.1, 1000.0)

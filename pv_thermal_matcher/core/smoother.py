@@ -46,7 +46,7 @@ import math
 import re
 import time
 from array import array
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -63,6 +63,7 @@ from .types import CameraEstimate, Observation, PosePrior, TieKind, TiePoint
 X = gtsam.symbol_shorthand.X  # camera pose of image index i
 L = gtsam.symbol_shorthand.L  # tie point of track id j
 G = gtsam.symbol_shorthand.G  # GNSS bias of image index i (Smoother._add_gnss_walk)
+A = gtsam.symbol_shorthand.A  # attitude bias of image index i (Smoother._add_attitude_bias)
 
 _SYMBOL_RE = re.compile(r'Symbol: ([a-zA-Z])(\d+)')
 # A window's LM stops at this relative cost decrease (it runs every image; the next windows
@@ -118,6 +119,9 @@ class _Priors:
     # GNSS error as states instead of per-image priors and increments (_add_gnss_walk):
     # white sigma east/north and up (m), walk rate east/north and up (m per sqrt(s)); None: off
     walk: tuple[float, float, float, float] | None = None
+    # ... and the attitude error as states (_add_attitude_bias, with the walk): white sigma,
+    # bias sigma roll/pitch and yaw (deg), bias correlation time (s); None: the priors above
+    attitude_bias: tuple[float, float, float, float] | None = None
 
 
 @dataclass
@@ -146,7 +150,7 @@ class DetachCounts:
 
 class _Camera:
     __slots__ = ('stamp_ns', 'prior', 'intrinsics', 'cal', 'pose', 'aligned', 'tracks',
-                 'gnss_bias')
+                 'gnss_bias', 'attitude_bias')
 
     def __init__(self, stamp_ns: int, prior: PosePrior, intrinsics: CameraIntrinsics,
                  cal: gtsam.Cal3_S2) -> None:
@@ -158,6 +162,8 @@ class _Camera:
         self.aligned = False
         self.tracks = array('q')  # ids of the tracks it observes
         self.gnss_bias: np.ndarray | None = None  # fix minus position (m, ENU), last walk solve
+        # the attitude's bias B (enu_from_optical prior = B x the unbiased attitude), last solve
+        self.attitude_bias: gtsam.Rot3 | None = None
 
 
 class _Track:
@@ -256,6 +262,23 @@ def _project(rotations: np.ndarray, centres: np.ndarray, cal: np.ndarray,
         u = cal[:, 0] * x_cam[:, 0] / depth + cal[:, 2]
         v = cal[:, 1] * x_cam[:, 1] / depth + cal[:, 3]
     return np.stack([u, v], axis=1), depth
+
+
+def _chain(ci: int, previous: int | None, step: Callable[[int, int], None],
+           anchor: Callable[[int, int], bool],
+           first: Callable[[int], None] | None = None) -> None:
+    """Link free image ci into a chain of bias states (previous: the free image before it):
+    a step from ci - 1 when it is free; else an anchor at a fixed neighbour ci - 1, or a step
+    across the unaligned images from the previous free one, or ``first`` for the very first;
+    and an anchor at a fixed ci + 1."""
+    if previous == ci - 1:
+        step(ci - 1, ci)
+    elif not anchor(ci, ci - 1):
+        if previous is not None:
+            step(previous, ci)  # across unaligned images
+        elif first is not None:
+            first(ci)
+    anchor(ci, ci + 1)
 
 
 def _closest_on_ray(origin: np.ndarray, direction: np.ndarray, point: np.ndarray) -> np.ndarray:
@@ -1051,7 +1074,11 @@ class Smoother:
                                cfg.refine_gnss_increment_sigma_up_m),
             increment_max_turn_deg=cfg.refine_gnss_increment_max_turn_deg,
             attitude_scale=cfg.refine_attitude_sigma_scale,
-            relative_attitude_sigma_deg=cfg.refine_relative_attitude_sigma_deg)
+            relative_attitude_sigma_deg=cfg.refine_relative_attitude_sigma_deg,
+            attitude_bias=(cfg.refine_attitude_white_sigma_deg,
+                           cfg.refine_attitude_bias_sigma_deg,
+                           cfg.refine_attitude_bias_sigma_yaw_deg, cfg.refine_attitude_bias_tau_s
+                           ) if walk and cfg.refine_attitude_model == 'bias' else None)
         self._solve(free, chosen, up, wide=wide, lm=lm, resolve=True, priors=priors)
         picked = set(chosen)
         rest = [tid for tid in tids if tid not in picked]
@@ -1170,15 +1197,19 @@ class Smoother:
             if priors.walk is None:
                 graph.add(gtsam.GPSFactor(X(ci), cam.prior.pose.position_enu_m,
                                           gtsam.noiseModel.Diagonal.Sigmas(self._gnss_sigma(ci))))
-            rot_sig = math.radians(max(cam.prior.attitude_sigma_deg * priors.attitude_scale,
-                                       cfg.attitude_sigma_min_deg))
-            graph.add(gtsam.PoseRotationPrior3D(X(ci), gtsam.Rot3(cam.prior.pose.enu_from_optical),
-                                                gtsam.noiseModel.Isotropic.Sigma(3, rot_sig)))
+            if priors.attitude_bias is None:  # else as states (_add_attitude_bias)
+                rot_sig = math.radians(max(cam.prior.attitude_sigma_deg * priors.attitude_scale,
+                                           cfg.attitude_sigma_min_deg))
+                graph.add(gtsam.PoseRotationPrior3D(
+                    X(ci), gtsam.Rot3(cam.prior.pose.enu_from_optical),
+                    gtsam.noiseModel.Isotropic.Sigma(3, rot_sig)))
         if priors.increments:
             self._add_gnss_increments(graph, free, free_set, priors)
         if priors.walk is not None:
             self._add_gnss_walk(graph, values, free, free_set, priors.walk)
-        if priors.relative_attitude_sigma_deg > 0:
+        if priors.attitude_bias is not None:
+            self._add_attitude_bias(graph, values, free, free_set, priors.attitude_bias)
+        if priors.relative_attitude_sigma_deg > 0 and priors.attitude_bias is None:
             self._add_relative_attitudes(graph, free, free_set, priors.relative_attitude_sigma_deg)
         noise = self._pixel_noise_wide if wide else self._pixel_noise
         fixed: dict[int, gtsam.PinholeCameraCal3_S2] = {}
@@ -1318,9 +1349,7 @@ class Smoother:
 
         def anchor(ci: int, cj: int) -> bool:
             """A prior on G(ci) at the bias of the fixed image cj, if cj has one."""
-            if not 0 <= cj < len(cams) or cj in free_set:
-                return False
-            if not cams[cj].aligned or cams[cj].gnss_bias is None:
+            if not self._fixed_with(cj, free_set, 'gnss_bias'):
                 return False
             graph.add(gtsam.PriorFactorPose3(
                 G(ci), gtsam.Pose3(gtsam.Rot3(), fix(ci) - cams[cj].gnss_bias),
@@ -1337,12 +1366,82 @@ class Smoother:
             graph.add(gtsam.PriorFactorPose3(
                 G(ci), gtsam.Pose3(gtsam.Rot3(), fix(ci)), gtsam.noiseModel.Diagonal.Sigmas(
                     np.concatenate([[1.0, 1.0, 1.0], self._gnss_sigma(ci) * spread]))))
-            if previous == ci - 1:
-                step(ci - 1, ci)
-            elif not anchor(ci, ci - 1) and previous is not None:
-                step(previous, ci)  # across unaligned images
-            anchor(ci, ci + 1)
+            _chain(ci, previous, step, anchor)
             previous = ci
+
+    def _add_attitude_bias(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                           free: list[int], free_set: set[int],
+                           attitude: tuple[float, float, float, float]) -> None:
+        """The attitude error as states (``attitude``: white sigma per image, the bias's sigma
+        about east/north and up in deg, its correlation time in s): the prior M_i = B_i S_i,
+        S_i the attitude without the bias, B_i a first-order Gauss-Markov process in the world
+        frame, plus white noise on each image. Each free image gets the state A(i) = (S_i,
+        its position); ``between(A(i), X(i))`` is the white noise (its translation held at 1 m:
+        A's position only follows the camera's, so no lever couples a rotation with it), and
+        ``between(A(i-1), A(i))`` the priors' relative rotation minus the bias step (across
+        unaligned images too; the translation free). The Gauss-Markov process enters as its
+        usual split into native factors: a step of sigma s sqrt((1 - phi^2) / phi), a pull of
+        the biases to zero at s sqrt((1 + phi) / (1 - phi)) per step (half on each end), phi =
+        exp(-dt / tau), and the stationary s on the first bias; a tile's runs start at their
+        fixed neighbours' biases. So the block's tilt is held to the bias's mean, not to the
+        GNSS heights' wander, and the shape to the bias's slow drift. In the camera's frame:
+        x, y ~ horizontal, z ~ down for a nadir camera, so the yaw sigma is z's. Huber on all of
+        it: a gimbal moving at a turn or a glitch in the stream is outvoted by the tie
+        points."""
+        white_deg, bias_h_deg, bias_up_deg, tau_s = attitude
+        huber = gtsam.noiseModel.mEstimator.Huber.Create(1.345)
+        bias_sig = np.radians([bias_h_deg, bias_h_deg, bias_up_deg])
+        white = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([*np.radians([white_deg] * 3), 1.0, 1.0, 1.0])))
+        cams = self._cams
+
+        def phi(a: int, b: int) -> float:
+            dt_s = max(abs(cams[b].stamp_ns - cams[a].stamp_ns) * 1e-9, 1e-3)
+            return math.exp(-dt_s / tau_s)
+
+        def step_sigmas(a: int, b: int) -> np.ndarray:
+            f = phi(a, b)
+            return bias_sig * math.sqrt((1 - f * f) / f)
+
+        def measured(ci: int) -> gtsam.Rot3:
+            return gtsam.Rot3(cams[ci].prior.pose.enu_from_optical)
+
+        def step(a: int, b: int) -> None:
+            noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(
+                np.concatenate([step_sigmas(a, b), [1e3, 1e3, 1e3]])))
+            rel = gtsam.Pose3(measured(a).between(measured(b)), cams[a].pose.rotation().unrotate(
+                cams[b].pose.translation() - cams[a].pose.translation()))
+            graph.add(gtsam.BetweenFactorPose3(A(a), A(b), rel, noise))
+            f = phi(a, b)
+            pull = gtsam.noiseModel.Diagonal.Sigmas(bias_sig * math.sqrt(
+                2 * (1 + f) / max(1 - f, 1e-12)))
+            for ci in (a, b):
+                graph.add(gtsam.PoseRotationPrior3D(A(ci), measured(ci), pull))
+
+        def anchor(ci: int, cj: int) -> bool:
+            """A prior on A(ci) at the bias of the fixed image cj, if cj has one."""
+            if not self._fixed_with(cj, free_set, 'attitude_bias'):
+                return False
+            graph.add(gtsam.PoseRotationPrior3D(
+                A(ci), cams[cj].attitude_bias.inverse().compose(measured(ci)),
+                gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(
+                    step_sigmas(ci, cj)))))
+            return True
+
+        previous: int | None = None
+        for ci in free:
+            values.insert(A(ci), values.atPose3(X(ci)))
+            graph.add(gtsam.BetweenFactorPose3(A(ci), X(ci), gtsam.Pose3(), white))
+            _chain(ci, previous, step, anchor, first=lambda c: graph.add(
+                gtsam.PoseRotationPrior3D(A(c), measured(c),  # the process's stationary sigma
+                                          gtsam.noiseModel.Diagonal.Sigmas(bias_sig))))
+            previous = ci
+
+    def _fixed_with(self, cj: int, free_set: set[int], bias: str) -> bool:
+        """Whether image index cj is an aligned image outside the solve with a ``bias``
+        (attribute name) from an earlier one: a tile's run starts there."""
+        return (0 <= cj < len(self._cams) and cj not in free_set and self._cams[cj].aligned
+                and getattr(self._cams[cj], bias) is not None)
 
     def _add_relative_attitudes(self, graph: gtsam.NonlinearFactorGraph, free: list[int],
                                 free_set: set[int], sigma_deg: float) -> None:
@@ -1426,8 +1525,12 @@ class Smoother:
             if result.exists(X(ci)):
                 self._cams[ci].pose = result.atPose3(X(ci))
             if result.exists(G(ci)):
-                self._cams[ci].gnss_bias = (self._cams[ci].prior.pose.position_enu_m
-                                            - result.atPose3(G(ci)).translation())
+                cam, g = self._cams[ci], result.atPose3(G(ci))
+                cam.gnss_bias = cam.prior.pose.position_enu_m - g.translation()
+            if result.exists(A(ci)):
+                cam = self._cams[ci]
+                cam.attitude_bias = gtsam.Rot3(cam.prior.pose.enu_from_optical).compose(
+                    result.atPose3(A(ci)).rotation().inverse())
         for tid in {tid for tid, _ in used}:
             if result.exists(L(tid)):
                 self._tracks[tid].point = result.atPoint3(L(tid))

@@ -156,15 +156,22 @@ def test_smoother_config_names_the_bad_field():
         SmootherConfig(refine_gnss_model='kalman')
     with pytest.raises(ConfigError, match='refine_gnss_walk_m_per_sqrt_s'):
         SmootherConfig(refine_gnss_walk_m_per_sqrt_s=0.0)
+    with pytest.raises(ConfigError, match='refine_attitude_model'):
+        SmootherConfig(refine_attitude_model='kalman')
+    with pytest.raises(ConfigError, match="refine_attitude_model 'bias' needs"):
+        SmootherConfig(refine_attitude_model='bias', refine_gnss_model='increments')
+    with pytest.raises(ConfigError, match='refine_attitude_bias_tau_s'):
+        SmootherConfig(refine_attitude_bias_tau_s=0.0)
 
 
 def test_the_global_lm_stops_at_its_relative_tolerance(run, survey):
     """``global_relative_error_tol``: the block's soft modes lower the cost by little per LM
     iteration, so the stopping rule decides how near the optimum the refinement ends: at 1e-8
-    within a millimetre of LM run to 1e-12, at the default (1e-4) millimetres off (3.6 mm here
-    with the GNSS walk, 1.7 mm with the increments across the turn, 4 mm without; with the walk
-    1e-6 stops as far off as 1e-4, with the increments 0.2 mm off; the default stays until the
-    pipeline's cuts are judged on converged blocks, see config)."""
+    within a millimetre of LM run to 1e-12, at the default (1e-4) measurably off (0.4 mm here
+    with the GNSS walk and the attitude bias states, which hold the soft modes; 3.6 mm with
+    the walk and per-image attitude priors, 1.7 mm with the increments across the turn, 4 mm
+    without; with the walk 1e-6 stops as far off as 1e-4, with the increments 0.2 mm off; the
+    default stays until the pipeline's cuts are judged on converged blocks, see config)."""
     def refined(tol):
         sm = Smoother(dataclasses.replace(CONFIG, global_relative_error_tol=tol,
                                           global_max_iterations=500))
@@ -175,7 +182,7 @@ def test_the_global_lm_stops_at_its_relative_tolerance(run, survey):
     converged, tight = refined(1e-12), refined(1e-8)
     default = np.array([e.pose.position_enu_m for e in run[0].camera_estimates()])
     assert np.abs(tight - converged).max() < 1e-3, np.abs(tight - converged).max()
-    assert np.abs(default - converged).max() > 1e-3, np.abs(default - converged).max()
+    assert np.abs(default - converged).max() > 2e-4, np.abs(default - converged).max()
 
 
 def test_global_refinement_matches_batch_lm_on_the_same_tie_points(run, survey):
@@ -426,9 +433,7 @@ def test_the_refinements_gnss_walk_holds_the_shape_as_far_as_the_error_is_correl
     walk = (0.15, 0.25, 0.05, 0.08)
 
     def build(free, values):
-        graph = gtsam.NonlinearFactorGraph()
-        sm._add_gnss_walk(graph, values, free, set(free), walk)
-        return graph
+        return _factors(sm._add_gnss_walk, free, values, walk)
 
     def state(shift_m, bias_m):
         v = gtsam.Values()
@@ -440,11 +445,7 @@ def test_the_refinements_gnss_walk_holds_the_shape_as_far_as_the_error_is_correl
                                                        prior.position_enu_m - bias_m(i)))
         return v
 
-    init = gtsam.Values()
-    for i, cam in enumerate(sm._cams):
-        init.insert(gtsam.symbol('x', i), gtsam.Pose3(gtsam.Rot3(cam.prior.pose.enu_from_optical),
-                                                      cam.prior.pose.position_enu_m))
-    graph = build(free, init)
+    graph = build(free, _cameras_at_priors(sm, free))
     assert graph.size() == 4 * n - 1  # pin, fix and datum share per image, n - 1 steps
     zero = np.zeros(3)
     assert graph.error(state(lambda i: zero, lambda i: zero)) < 1e-4  # rotations: 100 rad
@@ -459,10 +460,7 @@ def test_the_refinements_gnss_walk_holds_the_shape_as_far_as_the_error_is_correl
 
     lo, hi = 3, n - 3
     tile = list(range(lo, hi))
-    tiled = gtsam.Values()
-    for i in tile:
-        tiled.insert(gtsam.symbol('x', i), init.atPose3(gtsam.symbol('x', i)))
-    graph = build(tile, tiled)
+    graph = build(tile, _cameras_at_priors(sm, tile))
     priors = [graph.at(k) for k in range(graph.size())
               if isinstance(graph.at(k), gtsam.PriorFactorPose3)]
     anchors = [f for f in priors if not np.allclose(
@@ -473,6 +471,92 @@ def test_the_refinements_gnss_walk_holds_the_shape_as_far_as_the_error_is_correl
     anchored = np.sort([sm._cams[lo - 1].gnss_bias, sm._cams[hi].gnss_bias], axis=0)
     got = np.sort([fixes[f.keys()[0]] - f.prior().translation() for f in anchors], axis=0)
     assert np.allclose(got, anchored, atol=1e-9)
+
+
+def test_the_refinements_attitude_bias_states_hold_the_tilt_to_the_bias_not_each_image(survey):
+    """``refine_attitude_model`` 'bias': one attitude state per image (the prior without its
+    bias), white noise against the camera, a Gauss-Markov bias between consecutive states. A
+    common rotation with the states following it costs only the bias's size; one image tilted
+    against its state costs the white sigma; half the block tilted with a bias jump between two
+    images costs the step, the same tilt drifting in slowly much less. Refined, every image
+    gets its bias written back; a tile's runs start at their fixed neighbours' biases."""
+    cfg = dataclasses.replace(CONFIG, refine_attitude_model='bias',
+                              refine_attitude_white_sigma_deg=1.0)
+    sm = Smoother(cfg)
+    _run(survey, sm)
+    sm.refine()
+    assert all(cam.attitude_bias is not None for cam in sm._cams)
+    n = len(sm._cams)
+    free = list(range(n))
+    attitude = (1.0, 0.6, 1.6, 300.0)
+
+    def build(free, values):
+        return _factors(sm._add_attitude_bias, free, values, attitude)
+
+    def state(turn_cam, turn_state):
+        """Cameras at their priors turned by turn_cam(i), states at the priors by turn_state(i)
+        (both in the world frame)."""
+        v = gtsam.Values()
+        for i, cam in enumerate(sm._cams):
+            m = gtsam.Rot3(cam.prior.pose.enu_from_optical)
+            t = cam.prior.pose.position_enu_m
+            v.insert(gtsam.symbol('x', i), gtsam.Pose3(turn_cam(i).compose(m), t))
+            v.insert(gtsam.symbol('a', i), gtsam.Pose3(turn_state(i).compose(m), t))
+        return v
+
+    graph = build(free, _cameras_at_priors(sm, free))
+    assert graph.size() == n + 3 * (n - 1) + 1  # white per image, step and 2 pulls, the first
+    same = gtsam.Rot3()
+    assert graph.error(state(lambda i: same, lambda i: same)) < 1e-6
+    tilt = gtsam.Rot3.Rx(math.radians(0.5))
+    common = graph.error(state(lambda i: tilt, lambda i: tilt))
+    assert 0.1 < common < 1.0  # (0.5 / 0.6)^2 / 2 from the first bias, the pulls weak
+    single = graph.error(state(lambda i: tilt if i == 4 else same, lambda i: same))
+    assert 0.1 < single < 0.2  # (0.5 / 1.0)^2 / 2: the white sigma
+    half = n // 2
+    jumped = graph.error(state(lambda i: tilt if i >= half else same,
+                               lambda i: tilt if i >= half else same))
+    drifted = graph.error(state(
+        lambda i: gtsam.Rot3.Rx(math.radians(0.5 * i / n)),
+        lambda i: gtsam.Rot3.Rx(math.radians(0.5 * i / n))))
+    # the jump 12 step sigmas (Huber: linear), the drift 0.5 of one per step over ~15 s
+    assert jumped > 5.0 and drifted < 0.25 * jumped
+
+    lo, hi = 3, n - 3
+    tile = list(range(lo, hi))
+    graph = build(tile, _cameras_at_priors(sm, tile))
+    rot_priors = [graph.at(k) for k in range(graph.size())
+                  if isinstance(graph.at(k), gtsam.PoseRotationPrior3D)]
+    assert len(rot_priors) == 2 * (len(tile) - 1) + 2  # the pulls, and at images lo - 1, hi
+    for ci, cj in ((lo, lo - 1), (hi - 1, hi)):
+        want = sm._cams[cj].attitude_bias.inverse().compose(
+            gtsam.Rot3(sm._cams[ci].prior.pose.enu_from_optical))
+        key = gtsam.symbol('a', ci)
+        assert any(f.keys()[0] == key and rotation_angle(f, want) < 1e-9 for f in rot_priors)
+
+
+def _factors(add, free, values, params):
+    """The graph one of the smoother's ``_add_*`` builders makes for the free image indices."""
+    graph = gtsam.NonlinearFactorGraph()
+    add(graph, values, free, set(free), params)
+    return graph
+
+
+def _cameras_at_priors(sm, indices):
+    """Values with each camera X(i) of ``indices`` at its prior pose."""
+    v = gtsam.Values()
+    for i in indices:
+        prior = sm._cams[i].prior.pose
+        v.insert(gtsam.symbol('x', i), gtsam.Pose3(gtsam.Rot3(prior.enu_from_optical),
+                                                   prior.position_enu_m))
+    return v
+
+
+def rotation_angle(factor, rot):
+    """Angle (rad) between a PoseRotationPrior3D's measured rotation and rot."""
+    probe = gtsam.Values()
+    probe.insert(factor.keys()[0], gtsam.Pose3(rot, np.zeros(3)))
+    return float(np.linalg.norm(factor.unwhitenedError(probe)))
 
 
 def test_global_solve_keeps_to_its_observation_budget_with_a_share_for_every_image(survey):
