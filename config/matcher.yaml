@@ -211,7 +211,7 @@ matcher_node:
     smoother.refine_attitude_bias_tau_s: 300.0
     # windows
     smoother.attitude_sigma_scale: 1.0
-    # global refinement
+    # global refinements ('priors' in the last one)
     smoother.refine_attitude_sigma_scale: 20.0
     # floor of the attitude prior sigma
     smoother.attitude_sigma_min_deg: 0.2

@@ -594,7 +594,7 @@ class SmootherConfig:
     # window needs it at face value: at 20x the first images of a 300-image survey tilted by
     # 10 deg and the chain never recovered.
     attitude_sigma_scale: float = 1.0  # windows
-    refine_attitude_sigma_scale: float = 20.0  # global refinement
+    refine_attitude_sigma_scale: float = 20.0  # global refinements ('priors' in the last one)
     attitude_sigma_min_deg: float = 0.2  # floor of the attitude prior sigma
     # ... but the attitude of consecutive images differs by the sensor's white noise alone
     # (the bias cancels), so the refinement ties each image's rotation to the next one's by
@@ -606,6 +606,7 @@ class SmootherConfig:
     # 1 deg, not the simulator's 0.4 deg of relative noise: as strong, on the dense survey's
     # first refinement, as 0.5 deg (0.46 m both, 0.69 m without), and on 118 images 0.5 deg
     # cost 0.029/0.030 -> 0.038/0.036 m (X/Y) where 1 deg gave 0.028/0.026 m.
+    # (In the last refinement only with refine_attitude_model 'priors'; 'bias' has its own.)
     refine_relative_attitude_sigma_deg: float = 1.0
     relative_attitude_max_gap_s: float = 3.0  # consecutive images at most this far apart
     # Weak prior on each tie point: no rank-deficient two-view point. Thousands of them add up,
