@@ -576,8 +576,8 @@ class SmootherConfig:
     refine_gnss_white_sigma_up_m: float = 0.25  # up
     refine_gnss_walk_m_per_sqrt_s: float = 0.05  # east/north bias wander per sqrt(second)
     refine_gnss_walk_up_m_per_sqrt_s: float = 0.08  # up
-    # ... and with the walk, the attitude error as states on the same ones ('bias'): the
-    # attitude sensor's bias, a first-order Gauss-Markov process in the world frame (sigma
+    # ... and the attitude error as states ('bias', with either GNSS model): the attitude
+    # sensor's bias, a first-order Gauss-Markov process in the world frame (sigma
     # per axis, correlation time), plus white noise per image (Smoother._add_attitude_bias). The
     # block's tilt is then held to the bias's mean instead of following the GNSS heights'
     # wander between strips; 'priors': each image's attitude prior at
@@ -698,10 +698,6 @@ class SmootherConfig:
         check_range(self, 'refine_gnss_increment_max_turn_deg', 0.0, 180.0)
         check_choice(self, 'refine_gnss_model', ('walk', 'increments'))
         check_choice(self, 'refine_attitude_model', ('priors', 'bias'))
-        if self.refine_attitude_model == 'bias' and self.refine_gnss_model != 'walk':
-            msg = ("SmootherConfig.refine_attitude_model 'bias' needs refine_gnss_model "
-                   f"'walk' (its states), got {self.refine_gnss_model!r}")
-            raise ConfigError(msg)
         check_range(self, 'gnss_sigma_scale', 0.1, 100.0)
         check_range(self, 'attitude_sigma_scale', 0.1, 1000.0)
         check_range(self, 'refine_attitude_sigma_scale', 0.1, 1000.0)

@@ -1065,6 +1065,11 @@ class Smoother:
         increments = (cfg.gnss_increments_in_refinement if gnss_increments is None
                       else gnss_increments)
         walk = increments and cfg.refine_gnss_model == 'walk'
+        if increments:
+            # the bias states are this solve's; an image outside it anchors no tile with an
+            # earlier one (a solve from the priors may have discarded it)
+            for cam in self._cams:
+                cam.gnss_bias = cam.attitude_bias = None
         priors = _Priors(
             increments=increments and not walk,
             walk=(cfg.refine_gnss_white_sigma_m, cfg.refine_gnss_white_sigma_up_m,
@@ -1078,7 +1083,7 @@ class Smoother:
             attitude_bias=(cfg.refine_attitude_white_sigma_deg,
                            cfg.refine_attitude_bias_sigma_deg,
                            cfg.refine_attitude_bias_sigma_yaw_deg, cfg.refine_attitude_bias_tau_s
-                           ) if walk and cfg.refine_attitude_model == 'bias' else None)
+                           ) if increments and cfg.refine_attitude_model == 'bias' else None)
         self._solve(free, chosen, up, wide=wide, lm=lm, resolve=True, priors=priors)
         picked = set(chosen)
         rest = [tid for tid in tids if tid not in picked]
@@ -1382,7 +1387,8 @@ class Smoother:
         unaligned images too; the translation free). The Gauss-Markov process enters as its
         usual split into native factors: a step of sigma s sqrt((1 - phi^2) / phi), a pull of
         the biases to zero at s sqrt((1 + phi) / (1 - phi)) per step (half on each end), phi =
-        exp(-dt / tau), and the stationary s on the first bias; a tile's runs start at their
+        exp(-dt / tau), and s sqrt(2) on the chain's first and last biases (together the
+        process's exact information for equal steps); a tile's runs start and end at their
         fixed neighbours' biases. So the block's tilt is held to the bias's mean, not to the
         GNSS heights' wander, and the shape to the bias's slow drift. In the camera's frame:
         x, y ~ horizontal, z ~ down for a nadir camera, so the yaw sigma is z's. Huber on all of
@@ -1418,6 +1424,11 @@ class Smoother:
             for ci in (a, b):
                 graph.add(gtsam.PoseRotationPrior3D(A(ci), measured(ci), pull))
 
+        def end(ci: int) -> None:
+            """The chain's first or last bias: half the process's stationary information."""
+            graph.add(gtsam.PoseRotationPrior3D(A(ci), measured(ci), gtsam.noiseModel.Diagonal
+                                                .Sigmas(bias_sig * math.sqrt(2.0))))
+
         def anchor(ci: int, cj: int) -> bool:
             """A prior on A(ci) at the bias of the fixed image cj, if cj has one."""
             if not self._fixed_with(cj, free_set, 'attitude_bias'):
@@ -1432,10 +1443,11 @@ class Smoother:
         for ci in free:
             values.insert(A(ci), values.atPose3(X(ci)))
             graph.add(gtsam.BetweenFactorPose3(A(ci), X(ci), gtsam.Pose3(), white))
-            _chain(ci, previous, step, anchor, first=lambda c: graph.add(
-                gtsam.PoseRotationPrior3D(A(c), measured(c),  # the process's stationary sigma
-                                          gtsam.noiseModel.Diagonal.Sigmas(bias_sig))))
+            _chain(ci, previous, step, anchor, first=end)
             previous = ci
+        if previous is not None and not self._fixed_with(previous + 1, free_set,
+                                                         'attitude_bias'):
+            end(previous)
 
     def _fixed_with(self, cj: int, free_set: set[int], bias: str) -> bool:
         """Whether image index cj is an aligned image outside the solve with a ``bias``

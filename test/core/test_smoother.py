@@ -158,8 +158,6 @@ def test_smoother_config_names_the_bad_field():
         SmootherConfig(refine_gnss_walk_m_per_sqrt_s=0.0)
     with pytest.raises(ConfigError, match='refine_attitude_model'):
         SmootherConfig(refine_attitude_model='kalman')
-    with pytest.raises(ConfigError, match="refine_attitude_model 'bias' needs"):
-        SmootherConfig(refine_attitude_model='bias', refine_gnss_model='increments')
     with pytest.raises(ConfigError, match='refine_attitude_bias_tau_s'):
         SmootherConfig(refine_attitude_bias_tau_s=0.0)
 
@@ -505,29 +503,31 @@ def test_the_refinements_attitude_bias_states_hold_the_tilt_to_the_bias_not_each
         return v
 
     graph = build(free, _cameras_at_priors(sm, free))
-    assert graph.size() == n + 3 * (n - 1) + 1  # white per image, step and 2 pulls, the first
+    assert graph.size() == n + 3 * (n - 1) + 2  # white per image, step and 2 pulls, the ends
     same = gtsam.Rot3()
     assert graph.error(state(lambda i: same, lambda i: same)) < 1e-6
     tilt = gtsam.Rot3.Rx(math.radians(0.5))
     common = graph.error(state(lambda i: tilt, lambda i: tilt))
-    assert 0.1 < common < 1.0  # (0.5 / 0.6)^2 / 2 from the first bias, the pulls weak
+    assert 0.1 < common < 1.0  # (0.5 / 0.6)^2 / 2 from the two ends, the pulls weak
+    turn = gtsam.Rot3.Rz(math.radians(0.5))  # yaw: 1.6 deg (the camera's z is down)
+    assert 0.02 < graph.error(state(lambda i: turn, lambda i: turn)) < 0.1
     single = graph.error(state(lambda i: tilt if i == 4 else same, lambda i: same))
     assert 0.1 < single < 0.2  # (0.5 / 1.0)^2 / 2: the white sigma
     half = n // 2
     jumped = graph.error(state(lambda i: tilt if i >= half else same,
                                lambda i: tilt if i >= half else same))
     drifted = graph.error(state(
-        lambda i: gtsam.Rot3.Rx(math.radians(0.5 * i / n)),
-        lambda i: gtsam.Rot3.Rx(math.radians(0.5 * i / n))))
-    # the jump 12 step sigmas (Huber: linear), the drift 0.5 of one per step over ~15 s
-    assert jumped > 5.0 and drifted < 0.25 * jumped
+        lambda i: gtsam.Rot3.Rx(math.radians(0.25 * i / n)),
+        lambda i: gtsam.Rot3.Rx(math.radians(0.25 * i / n))))
+    # the jump 12 step sigmas (Huber: linear), half the tilt drifting in at 0.3 of one a step
+    assert jumped > 5.0 and drifted < 0.1 * jumped
 
     lo, hi = 3, n - 3
     tile = list(range(lo, hi))
     graph = build(tile, _cameras_at_priors(sm, tile))
     rot_priors = [graph.at(k) for k in range(graph.size())
                   if isinstance(graph.at(k), gtsam.PoseRotationPrior3D)]
-    assert len(rot_priors) == 2 * (len(tile) - 1) + 2  # the pulls, and at images lo - 1, hi
+    assert len(rot_priors) == 2 * (len(tile) - 1) + 2  # the pulls, the anchors at lo - 1, hi
     for ci, cj in ((lo, lo - 1), (hi - 1, hi)):
         want = sm._cams[cj].attitude_bias.inverse().compose(
             gtsam.Rot3(sm._cams[ci].prior.pose.enu_from_optical))
