@@ -119,8 +119,8 @@ class _Priors:
     # GNSS error as states instead of per-image priors and increments (_add_gnss_walk):
     # white sigma east/north and up (m), walk rate east/north and up (m per sqrt(s)); None: off
     walk: tuple[float, float, float, float] | None = None
-    # ... and the attitude error as states (_add_attitude_bias, with the walk): white sigma,
-    # bias sigma roll/pitch and yaw (deg), bias correlation time (s); None: the priors above
+    # ... and the attitude error as states (_add_attitude_bias, the last refinement): white
+    # sigma, bias sigma roll/pitch and yaw (deg), bias correlation time (s); None: the priors
     attitude_bias: tuple[float, float, float, float] | None = None
 
 
@@ -1405,20 +1405,19 @@ class Smoother:
             dt_s = max(abs(cams[b].stamp_ns - cams[a].stamp_ns) * 1e-9, 1e-3)
             return math.exp(-dt_s / tau_s)
 
-        def step_sigmas(a: int, b: int) -> np.ndarray:
-            f = phi(a, b)
+        def step_sigmas(f: float) -> np.ndarray:
             return bias_sig * math.sqrt((1 - f * f) / f)
 
         def measured(ci: int) -> gtsam.Rot3:
             return gtsam.Rot3(cams[ci].prior.pose.enu_from_optical)
 
         def step(a: int, b: int) -> None:
+            f = phi(a, b)
             noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(
-                np.concatenate([step_sigmas(a, b), [1e3, 1e3, 1e3]])))
+                np.concatenate([step_sigmas(f), [1e3, 1e3, 1e3]])))
             rel = gtsam.Pose3(measured(a).between(measured(b)), cams[a].pose.rotation().unrotate(
                 cams[b].pose.translation() - cams[a].pose.translation()))
             graph.add(gtsam.BetweenFactorPose3(A(a), A(b), rel, noise))
-            f = phi(a, b)
             pull = gtsam.noiseModel.Diagonal.Sigmas(bias_sig * math.sqrt(
                 2 * (1 + f) / max(1 - f, 1e-12)))
             for ci in (a, b):
@@ -1436,7 +1435,7 @@ class Smoother:
             graph.add(gtsam.PoseRotationPrior3D(
                 A(ci), cams[cj].attitude_bias.inverse().compose(measured(ci)),
                 gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(
-                    step_sigmas(ci, cj)))))
+                    step_sigmas(phi(ci, cj))))))
             return True
 
         previous: int | None = None
@@ -1534,13 +1533,13 @@ class Smoother:
     def _write_back(self, result: gtsam.Values, free: list[int],
                     used: list[tuple[int, int]]) -> None:
         for ci in free:
+            cam = self._cams[ci]
             if result.exists(X(ci)):
-                self._cams[ci].pose = result.atPose3(X(ci))
+                cam.pose = result.atPose3(X(ci))
             if result.exists(G(ci)):
-                cam, g = self._cams[ci], result.atPose3(G(ci))
-                cam.gnss_bias = cam.prior.pose.position_enu_m - g.translation()
+                cam.gnss_bias = (cam.prior.pose.position_enu_m
+                                 - result.atPose3(G(ci)).translation())
             if result.exists(A(ci)):
-                cam = self._cams[ci]
                 cam.attitude_bias = gtsam.Rot3(cam.prior.pose.enu_from_optical).compose(
                     result.atPose3(A(ci)).rotation().inverse())
         for tid in {tid for tid, _ in used}:

@@ -532,7 +532,7 @@ def test_the_refinements_attitude_bias_states_hold_the_tilt_to_the_bias_not_each
         want = sm._cams[cj].attitude_bias.inverse().compose(
             gtsam.Rot3(sm._cams[ci].prior.pose.enu_from_optical))
         key = gtsam.symbol('a', ci)
-        assert any(f.keys()[0] == key and rotation_angle(f, want) < 1e-9 for f in rot_priors)
+        assert any(f.keys()[0] == key and _rotation_angle(f, want) < 1e-9 for f in rot_priors)
 
 
 def _factors(add, free, values, params):
@@ -552,7 +552,7 @@ def _cameras_at_priors(sm, indices):
     return v
 
 
-def rotation_angle(factor, rot):
+def _rotation_angle(factor, rot):
     """Angle (rad) between a PoseRotationPrior3D's measured rotation and rot."""
     probe = gtsam.Values()
     probe.insert(factor.keys()[0], gtsam.Pose3(rot, np.zeros(3)))
