@@ -33,6 +33,7 @@ class SyntheticObservation:
     stamp_ns: int
     u_px: float
     v_px: float
+    line_angle_rad: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -93,14 +94,18 @@ class _TrackEmitter:
     """Turns sightings into frontend-like observations: a track starts (with the earlier
     sighting, as the frontend emits the neighbour's observation) when a second image sees its
     point. Adds pixel noise and wrong observations (whole-module shifts of 20-60 px, the
-    repetitive-grid mismatches)."""
+    repetitive-grid mismatches). ``line_noise_px`` (along, across): line endpoints get their
+    noise along and across a segment instead, the segment along the image rows or columns, and
+    its direction in the observation (None: the points' noise, no direction)."""
 
     def __init__(self, rng: np.random.Generator, pixel_sigma_px: float,
-                 outlier_fraction: float) -> None:
+                 outlier_fraction: float,
+                 line_noise_px: tuple[float, float] | None = None) -> None:
         self.rng = rng
         self.sigma = pixel_sigma_px
         self.outlier_fraction = outlier_fraction
-        self.pending: dict[int, tuple[int, float, float, bool]] = {}
+        self.line_noise_px = line_noise_px
+        self.pending: dict[int, tuple[int, float, float, bool, float]] = {}
         self.started: set[int] = set()
         self.outliers = 0
 
@@ -110,19 +115,27 @@ class _TrackEmitter:
         noisy = uv_px + rng.normal(0.0, self.sigma, uv_px.shape)
         wrong = rng.random(len(ids)) < self.outlier_fraction
         shift = rng.choice([-1.0, 1.0], (len(ids), 2)) * rng.uniform(20.0, 60.0, (len(ids), 2))
+        angles = np.full(len(ids), math.nan)
+        if self.line_noise_px is not None:
+            line = kinds != TieKind.POINT
+            angles[line] = rng.choice([0.0, math.pi / 2], int(line.sum()))
+            e = rng.normal(0.0, 1.0, (len(ids), 2)) * np.asarray(self.line_noise_px)
+            c, s = np.cos(angles), np.sin(angles)
+            noisy[line] = uv_px[line] + np.column_stack([e[:, 0] * c - e[:, 1] * s,
+                                                         e[:, 0] * s + e[:, 1] * c])[line]
         noisy[wrong] += shift[wrong]
         obs: list[SyntheticObservation] = []
-        for j, (u, v), bad, kind in zip(map(int, ids), noisy, wrong, kinds):
+        for j, (u, v), bad, kind, a in zip(map(int, ids), noisy, wrong, kinds, angles):
             kind = TieKind(int(kind))
             if j not in self.started:
                 if j not in self.pending:
-                    self.pending[j] = (stamp_ns, float(u), float(v), bool(bad))
+                    self.pending[j] = (stamp_ns, float(u), float(v), bool(bad), float(a))
                     continue
-                s0, u0, v0, bad0 = self.pending.pop(j)
-                obs.append(SyntheticObservation(j, kind, s0, u0, v0))
+                s0, u0, v0, bad0, a0 = self.pending.pop(j)
+                obs.append(SyntheticObservation(j, kind, s0, u0, v0, a0))
                 self.outliers += bad0
                 self.started.add(j)
-            obs.append(SyntheticObservation(j, kind, stamp_ns, float(u), float(v)))
+            obs.append(SyntheticObservation(j, kind, stamp_ns, float(u), float(v), float(a)))
             self.outliers += bool(bad)
         return obs
 
@@ -134,10 +147,12 @@ def make_survey(*, strips: int = 4, per_strip: int = 25, altitude_m: float = 40.
                 gnss_offset_sigma_m: float = 1.5, gnss_wander_sigma_m: float = 0.3,
                 gnss_wander_tau_s: float = 120.0, gnss_noise_m: float = 0.05,
                 attitude_sigma_deg: float = 1.0, attitude_bias_deg: float = 0.0,
-                interval_s: float = 0.75, seed: int = 0) -> SyntheticSurvey:
+                interval_s: float = 0.75, line_noise_px: tuple[float, float] | None = None,
+                seed: int = 0) -> SyntheticSurvey:
     """A seeded synthetic survey; see the module docstring. Defaults: about 4 x 27 images.
     ``attitude_bias_deg``: every attitude prior also turned by this much about one fixed axis
-    (a sensor bias common to the survey; 0: white noise only)."""
+    (a sensor bias common to the survey; 0: white noise only). ``line_noise_px``: the line
+    endpoints' noise along and across their segment (see _TrackEmitter; None: the points')."""
     rng = np.random.default_rng(seed)
     intr = CameraIntrinsics()
     plan = _flight_plan(strips, per_strip, altitude_m, intr, front_overlap, side_overlap,
@@ -162,7 +177,7 @@ def make_survey(*, strips: int = 4, per_strip: int = 25, altitude_m: float = 40.
     wander = _ou(rng, n, interval_s, gnss_wander_tau_s, gnss_wander_sigma_m)
     stamps = [1_700_000_000_000_000_000 + int(i * interval_s * 1e9) for i in range(n)]
 
-    emit = _TrackEmitter(rng, pixel_sigma_px, outlier_fraction)
+    emit = _TrackEmitter(rng, pixel_sigma_px, outlier_fraction, line_noise_px)
     images = []
     for i, pose in enumerate(truth):
         uv, depth = pose.project(landmarks, intr)

@@ -167,8 +167,12 @@ matcher_node:
     frontend.baseline_ratio: 0.8
     # frontend.baseline_magsac_px (float; see PipelineConfig)
     frontend.baseline_magsac_px: 3.0
-    # tie-point measurement sigma
+    # a point's sigma (a line endpoint's if its direction is unknown)
     smoother.pixel_sigma_px: 1.0
+    # a line endpoint's sigma along its segment
+    smoother.line_along_sigma_px: 1.0
+    # a line endpoint's sigma across its segment
+    smoother.line_across_sigma_px: 0.25
     # Cauchy kernel width in sigmas (held to 20 % outliers, platform)
     smoother.cauchy_k_sigma: 2.0
     # times the fix's sigma; GNSS error is correlated: keep >= 1

@@ -533,7 +533,12 @@ class SmootherConfig:
     """Incremental aerial triangulation: per image resection, a bounded local window adjustment
     and a global Levenberg-Marquardt refinement at the end (core/smoother.py)."""
 
-    pixel_sigma_px: float = 1.0  # tie-point measurement sigma
+    pixel_sigma_px: float = 1.0  # a point's sigma (a line endpoint's if its direction is unknown)
+    # A line endpoint's error lies along its segment (where LSD ends it), barely across it (the
+    # edge's position): the simulator's truth transfers a pair's endpoints with 0.54 px RMS
+    # along, 0.13 px across, its SIFT points with 0.37/0.45 px in u/v (session 27).
+    line_along_sigma_px: float = 1.0  # a line endpoint's sigma along its segment
+    line_across_sigma_px: float = 0.25  # a line endpoint's sigma across its segment
     cauchy_k_sigma: float = 2.0  # Cauchy kernel width in sigmas (held to 20 % outliers, platform)
     gnss_sigma_scale: float = 1.0  # times the fix's sigma; GNSS error is correlated: keep >= 1
     gnss_sigma_min_m: float = 0.5  # floor of the GNSS position sigma per axis
@@ -679,7 +684,8 @@ class SmootherConfig:
     global_refinement: bool = True  # run the global LM in finish()
 
     def __post_init__(self) -> None:
-        for name in ('pixel_sigma_px', 'cauchy_k_sigma', 'gnss_sigma_min_m',
+        for name in ('pixel_sigma_px', 'line_along_sigma_px', 'line_across_sigma_px',
+                     'cauchy_k_sigma', 'gnss_sigma_min_m',
                      'gnss_increment_sigma_m', 'gnss_increment_sigma_up_m',
                      'refine_gnss_increment_sigma_m', 'refine_gnss_increment_sigma_up_m',
                      'refine_gnss_white_sigma_m', 'refine_gnss_white_sigma_up_m',

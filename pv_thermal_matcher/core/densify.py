@@ -603,6 +603,8 @@ class _Matched:
     uv_a: np.ndarray
     uv_b: np.ndarray
     kinds: list
+    angles_a_rad: np.ndarray  # line endpoints' segment directions (NaN: a point)
+    angles_b_rad: np.ndarray
     difference_m: np.ndarray | None  # Smoother.pair_difference_m before any pair is linked
     ground_m: float  # the pair's ground height (ENU up, m)
 
@@ -668,7 +670,7 @@ def _match(smoother: Smoother, frontend: Frontend, old, new, poses: Mapping[int,
         return None
     diff, count = smoother.pair_difference_m(old.stamp_ns, new.stamp_ns, ties.uv_a, ties.uv_b)
     return _Matched(old.stamp_ns, new.stamp_ns, ties.uv_a, ties.uv_b, list(ties.kinds),
-                    diff if count >= 3 else None, ground)
+                    ties.angles_a_rad, ties.angles_b_rad, diff if count >= 3 else None, ground)
 
 
 def _unconfirmed_turns(matched: list[_Matched], lost_turns: set[int],
@@ -730,6 +732,7 @@ def _agree_with_neighbours(matched: list[_Matched], order: Mapping[int, int],
 def _link(smoother: Smoother, m: _Matched, config: DensifyConfig, stats: DensifyStats) -> bool:
     """Link a pair that passed the consensus; True when it was linked."""
     counts = smoother.link_pair(m.stamp_a, m.stamp_b, m.uv_a, m.uv_b, m.kinds,
+                                angles_a_rad=m.angles_a_rad, angles_b_rad=m.angles_b_rad,
                                 conflict_fraction_max=config.conflict_fraction_max,
                                 pair_shift_max_m=config.shift_max_m,
                                 tie_deviation_max_m=config.tie_deviation_max_m,

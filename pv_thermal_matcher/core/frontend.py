@@ -21,7 +21,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections import OrderedDict, defaultdict
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -87,20 +87,30 @@ class _Stored:
 
 @dataclass(frozen=True)
 class _Ties:
-    """Accepted ties of one pair: keys and pixels in the stored (a) and new (b) image."""
+    """Accepted ties of one pair: keys and pixels in the stored (a) and new (b) image, and
+    each line endpoint's segment direction in each (rad, NaN for a point; TrackObservation)."""
 
     keys_a: list
     keys_b: list
     uv_a: np.ndarray
     uv_b: np.ndarray
     kinds: list
+    angles_a_rad: np.ndarray
+    angles_b_rad: np.ndarray
     h_ab: np.ndarray | None = None  # the pair's refined mapping (None: SIFT baseline)
     held: bool = False  # a turn pair aligned by a margin only a closed loop can confirm
     # Median height of the ties through the raw priors (short-gap pairs only, else None).
     raw_height_m: float | None = None
 
     def drop(self) -> _Ties:
-        return _Ties([], [], self.uv_a[:0], self.uv_b[:0], [], self.h_ab)
+        return _Ties([], [], self.uv_a[:0], self.uv_b[:0], [], self.angles_a_rad[:0],
+                     self.angles_b_rad[:0], self.h_ab)
+
+    def links(self) -> Iterator[tuple]:
+        """Per tie: (key a, key b, uv a, uv b, kind, angle a, angle b), TrackBook.link's order
+        less the stamps."""
+        return zip(self.keys_a, self.keys_b, map(tuple, self.uv_a), map(tuple, self.uv_b),
+                   self.kinds, map(float, self.angles_a_rad), map(float, self.angles_b_rad))
 
 
 @dataclass
@@ -385,10 +395,9 @@ class Frontend:
             stats.time_criteria_ms += self._ms(t0)
         observations: list[TrackObservation] = []
         for old, ties, _ in pair_ties:
-            for ka, kb, ua, ub, kind in zip(ties.keys_a, ties.keys_b, ties.uv_a, ties.uv_b,
-                                            ties.kinds):
-                observations.extend(self._tracks.link(old.stamp_ns, ka, tuple(ua), new.stamp_ns,
-                                                      kb, tuple(ub), kind))
+            for ka, kb, ua, ub, kind, aa, ab in ties.links():
+                observations.extend(self._tracks.link(old.stamp_ns, ka, ua, new.stamp_ns, kb, ub,
+                                                      kind, aa, ab))
         for a, b, ties in joined:
             observations.extend(self._link_held(a, b, ties))
         if chain:
@@ -691,6 +700,9 @@ class Frontend:
             [('p', int(j)) for j in pp[:, 1]]
         kinds = [TieKind.LINE_START if e == 0 else TieKind.LINE_END for e in end] + \
             [TieKind.POINT] * len(pp)
+        no_angle = np.full(len(pp), np.nan)
+        angles_a = np.concatenate([old.lines.angles_rad()[lp[li, 0]], no_angle])
+        angles_b = np.concatenate([new.lines.angles_rad()[lp[li, 1]], no_angle])
         raw_height = crit.raw_tie_height_m(old.prior.pose, new.prior.pose, old.intrinsics,
                                            new.intrinsics, uv_a[keep], uv_b[keep]) \
             if self._short_gap(old, new) else None
@@ -704,7 +716,8 @@ class Frontend:
         stats.time_criteria_ms += self._ms(t0)
         held = hold and not nstats.matched and len(idx) > 0
         return _Ties([keys_a[i] for i in idx], [keys_b[i] for i in idx], uv_a[idx], uv_b[idx],
-                     [kinds[i] for i in idx], m.h_ab, held, raw_height)
+                     [kinds[i] for i in idx], angles_a[idx], angles_b[idx], m.h_ab, held,
+                     raw_height)
 
     def _short_gap(self, old: _Stored, new: _Stored) -> bool:
         """Are the two images close enough in time for their raw priors' relative error to be
@@ -839,10 +852,8 @@ class Frontend:
     def _link_held(self, a: int, b: int, ties: _Ties) -> list[TrackObservation]:
         """The observations a held pair of two stored images adds once accepted."""
         observations: list[TrackObservation] = []
-        for ka, kb, ua, ub, kind in zip(ties.keys_a, ties.keys_b, ties.uv_a, ties.uv_b,
-                                        ties.kinds):
-            observations.extend(self._tracks.link_stored(a, ka, tuple(ua), b, kb, tuple(ub),
-                                                         kind))
+        for ka, kb, ua, ub, kind, aa, ab in ties.links():
+            observations.extend(self._tracks.link_stored(a, ka, ua, b, kb, ub, kind, aa, ab))
         return observations
 
     def _consistent_pairs(self, pair_ties: list, stats: FrameStats) -> list:
@@ -955,4 +966,5 @@ class Frontend:
         stats.time_matching_ms += self._ms(t0)
         return _Ties([('p', int(i)) for i in pairs[:, 0]], [('p', int(j)) for j in pairs[:, 1]],
                      old.points.uv_px[pairs[:, 0]], new.points.uv_px[pairs[:, 1]],
-                     [TieKind.POINT] * len(pairs))
+                     [TieKind.POINT] * len(pairs), np.full(len(pairs), np.nan),
+                     np.full(len(pairs), np.nan))

@@ -88,6 +88,7 @@ class TrackObservationLike(Protocol):
     stamp_ns: int
     u_px: float
     v_px: float
+    line_angle_rad: float  # a line endpoint's segment direction (NaN: a point, or unknown)
 
 
 @dataclass
@@ -166,27 +167,59 @@ class _Camera:
         self.attitude_bias: gtsam.Rot3 | None = None
 
 
+class _PixelNoise:
+    """The robust pixel noise models of one kernel width: isotropic for points (and a line
+    endpoint whose direction is unknown), and for a line endpoint the two sigmas along and
+    across its segment, in one-degree bins of its direction (shared models, not one per
+    observation: millions of them)."""
+
+    def __init__(self, config: SmootherConfig, kernel_k: float) -> None:
+        self._kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(kernel_k)
+        self._along = config.line_along_sigma_px
+        self._across = config.line_across_sigma_px
+        self.point = gtsam.noiseModel.Robust.Create(
+            self._kernel, gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma_px))
+        self._lines: dict[int, gtsam.noiseModel.Robust] = {}
+
+    def of(self, kind: TieKind, angle_rad: float) -> gtsam.noiseModel.Robust:
+        if kind == TieKind.POINT or not math.isfinite(angle_rad):
+            return self.point
+        b = int(round(math.degrees(angle_rad))) % 180
+        model = self._lines.get(b)
+        if model is None:
+            c, s = math.cos(math.radians(b)), math.sin(math.radians(b))
+            # rows: the error's component along the segment, then across it, over its sigma
+            r = np.array([[c / self._along, s / self._along],
+                          [-s / self._across, c / self._across]])
+            model = self._lines[b] = gtsam.noiseModel.Robust.Create(
+                self._kernel, gtsam.noiseModel.Gaussian.SqrtInformation(r))
+        return model
+
+
 class _Track:
     """One tie track, its observations in compact arrays (not a Python object per
     observation: at the paper's 3767 images that is millions of them)."""
 
-    __slots__ = ('kind', 'cams', 'uv', 'raw', 'active', 'point')
+    __slots__ = ('kind', 'cams', 'uv', 'raw', 'angles', 'active', 'point')
 
     def __init__(self, kind: TieKind) -> None:
         self.kind = kind
         self.cams = array('i')  # camera indices
         self.uv = array('d')  # undistorted pixels u0, v0, u1, v1, ... (adjustment)
         self.raw: array | None = None  # pixels as observed (export); None: the same as uv
+        self.angles = array('f')  # a line endpoint's segment direction per observation (rad)
         self.active = bytearray()  # 1: in use, 0: rejected
         self.point: np.ndarray | None = None
 
-    def add(self, ci: int, uv: tuple[float, float], raw: tuple[float, float]) -> None:
+    def add(self, ci: int, uv: tuple[float, float], raw: tuple[float, float],
+            angle_rad: float = math.nan) -> None:
         if self.raw is None and raw != uv:
             self.raw = array('d', self.uv)
         self.cams.append(ci)
         self.uv.extend(uv)
         if self.raw is not None:
             self.raw.extend(raw)
+        self.angles.append(angle_rad)
         self.active.append(1)
 
     def uv_at(self, k: int) -> tuple[float, float]:
@@ -203,7 +236,7 @@ class _Track:
         """A new track (no point) with these observations, their active flags kept."""
         out = _Track(self.kind)
         for k in ks:
-            out.add(self.cams[k], self.uv_at(k), self.raw_at(k))
+            out.add(self.cams[k], self.uv_at(k), self.raw_at(k), self.angles[k])
         out.active = bytearray(self.active[k] for k in ks)
         return out
 
@@ -334,14 +367,10 @@ class Smoother:
         self._index: dict[int, int] = {}
         self._tracks: dict[int, _Track] = {}
         self._cals: dict[CameraIntrinsics, gtsam.Cal3_S2] = {}
-        sigma = config.pixel_sigma_px
-        self._pixel_noise = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Cauchy.Create(config.cauchy_k_sigma),
-            gtsam.noiseModel.Isotropic.Sigma(2, sigma))
-        # Graduated start when an image has only its prior: a wide kernel first.
-        self._pixel_noise_wide = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Cauchy.Create(config.cauchy_k_sigma * 10.0),
-            gtsam.noiseModel.Isotropic.Sigma(2, sigma))
+        # Per kernel width (the normal one, and a wide one for a graduated start when an image
+        # has only its prior): the points' noise, and a line endpoint's per direction bin.
+        self._pixel_noise = _PixelNoise(config, config.cauchy_k_sigma)
+        self._pixel_noise_wide = _PixelNoise(config, config.cauchy_k_sigma * 10.0)
         self._landmark_noise = gtsam.noiseModel.Isotropic.Sigma(3, config.landmark_prior_sigma_m)
         # link_pair: per camera, pixel -> track (built on demand); merged track -> survivor
         self._pixel_index: dict[int, dict[tuple[int, int], int]] = {}
@@ -475,7 +504,8 @@ class Smoother:
                 if ci in t.cams:
                     up.dropped_observations += 1
                     continue
-                t.add(ci, (float(u[0]), float(u[1])), (float(r[0]), float(r[1])))
+                t.add(ci, (float(u[0]), float(u[1])), (float(r[0]), float(r[1])),
+                      float(getattr(o, 'line_angle_rad', math.nan)))
                 cam.tracks.append(tid)
                 touched.add(tid)
         return touched
@@ -666,7 +696,8 @@ class Smoother:
                          and self._tracks[tid].kind != TieKind.POINT], dtype=np.float64)
 
     def link_pair(self, stamp_a: int, stamp_b: int, uv_a: np.ndarray, uv_b: np.ndarray,
-                  kinds: list[TieKind], *, conflict_fraction_max: float,
+                  kinds: list[TieKind], *, angles_a_rad: np.ndarray | None = None,
+                  angles_b_rad: np.ndarray | None = None, conflict_fraction_max: float,
                   pair_shift_max_m: float, tie_deviation_max_m: float,
                   height_max_m: float = math.inf) -> LinkCounts:
         """Join a pair's ties (pixels as observed) to the tracks: a tie whose feature has a
@@ -694,6 +725,9 @@ class Smoother:
         ca, cb = self._index[stamp_a], self._index[stamp_b]
         counts = LinkCounts()
         rays_a, rays_b = self._rays(ca, uv_a), self._rays(cb, uv_b)
+        no_angles = np.full(len(kinds), math.nan)
+        ang_a = no_angles if angles_a_rad is None else np.asarray(angles_a_rad, dtype=float)
+        ang_b = no_angles if angles_b_rad is None else np.asarray(angles_b_rad, dtype=float)
 
         def plan(i: int) -> tuple[str, int | None, int | None]:
             ta, tb = self._track_at(ca, uv_a[i]), self._track_at(cb, uv_b[i])
@@ -742,13 +776,14 @@ class Smoother:
                 self._merge_tracks(ta, tb)
                 counts.merged += 1
             elif what == 'extend':
-                tid, ci, uv = (ta, cb, uv_b[i]) if ta is not None else (tb, ca, uv_a[i])
-                self._add_raw(tid, ci, uv, kinds[i])
+                tid, ci, uv, ang = (ta, cb, uv_b[i], ang_b[i]) if ta is not None else \
+                    (tb, ca, uv_a[i], ang_a[i])
+                self._add_raw(tid, ci, uv, kinds[i], ang)
                 counts.extended += 1
             else:
                 tid = self._new_track_id()
-                self._add_raw(tid, ca, uv_a[i], kinds[i])
-                self._add_raw(tid, cb, uv_b[i], kinds[i])
+                self._add_raw(tid, ca, uv_a[i], kinds[i], ang_a[i])
+                self._add_raw(tid, cb, uv_b[i], kinds[i], ang_b[i])
                 counts.new += 1
         return counts
 
@@ -841,9 +876,11 @@ class Smoother:
         self._next_track += 1
         return self._next_track - 1
 
-    def _add_raw(self, tid: int, ci: int, uv: np.ndarray, kind: TieKind) -> None:
+    def _add_raw(self, tid: int, ci: int, uv: np.ndarray, kind: TieKind,
+                 angle_rad: float = math.nan) -> None:
         """One observation (pixel as observed) of track tid in camera ci."""
-        ob = TrackObservation(tid, kind, self._cams[ci].stamp_ns, float(uv[0]), float(uv[1]))
+        ob = TrackObservation(tid, kind, self._cams[ci].stamp_ns, float(uv[0]), float(uv[1]),
+                              float(angle_rad))
         self._attach([ob], SmootherUpdate())
         if ci in self._pixel_index:
             self._pixel_index[ci][self._pixel_key(uv)] = tid
@@ -854,7 +891,7 @@ class Smoother:
             else (tb, ta)
         tk, tg = self._tracks[keep], self._tracks.pop(gone)
         for k, ci in enumerate(tg.cams):
-            tk.add(ci, tg.uv_at(k), tg.raw_at(k))
+            tk.add(ci, tg.uv_at(k), tg.raw_at(k), tg.angles[k])
             tk.active[-1] = tg.active[k]
             tracks = self._cams[ci].tracks
             tracks[tracks.index(gone)] = keep
@@ -1229,15 +1266,16 @@ class Smoother:
             values.insert(L(tid), point)
             graph.add(gtsam.PriorFactorPoint3(L(tid), point, self._landmark_noise))
             for k, ci in obs:
+                model = noise.of(t.kind, t.angles[k])
                 if ci in free_set:
                     graph.add(gtsam.GenericProjectionFactorCal3_S2(
-                        np.array(t.uv_at(k)), noise, X(ci), L(tid), self._cams[ci].cal))
+                        np.array(t.uv_at(k)), model, X(ci), L(tid), self._cams[ci].cal))
                 else:
                     cam = fixed.get(ci)
                     if cam is None:
                         cam = fixed[ci] = gtsam.PinholeCameraCal3_S2(self._cams[ci].pose,
                                                                      self._cams[ci].cal)
-                    graph.add(gtsam.TriangulationFactorCal3_S2(cam, np.array(t.uv_at(k)), noise,
+                    graph.add(gtsam.TriangulationFactorCal3_S2(cam, np.array(t.uv_at(k)), model,
                                                                L(tid)))
                 used.append((tid, k))
         return graph, values, used

@@ -15,6 +15,7 @@ Rules that keep ids stable and tracks clean (one wrong link spoils a whole track
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from .types import TieKind
@@ -24,13 +25,18 @@ FeatureKey = tuple
 
 @dataclass(frozen=True)
 class TrackObservation:
-    """One observation of a track in one image, pixel in OpenCV convention."""
+    """One observation of a track in one image, pixel in OpenCV convention.
+
+    ``line_angle_rad``: for a line endpoint, the direction of its segment in this image (rad,
+    from +u toward +v, modulo pi): the adjustment weighs the endpoint's error along the segment
+    and across it apart. NaN for a point, or when unknown."""
 
     track_id: int
     kind: TieKind
     stamp_ns: int
     u_px: float
     v_px: float
+    line_angle_rad: float = math.nan
 
 
 class TrackBook:
@@ -52,7 +58,8 @@ class TrackBook:
 
     def link_stored(self, stamp_a: int, key_a: FeatureKey, uv_a: tuple[float, float],
                     stamp_b: int, key_b: FeatureKey, uv_b: tuple[float, float],
-                    kind: TieKind) -> list[TrackObservation]:
+                    kind: TieKind, angle_a_rad: float = math.nan,
+                    angle_b_rad: float = math.nan) -> list[TrackObservation]:
         """Record a match between two stored images (a pair accepted after both arrived): the
         track of whichever feature has one is extended to the other; same rules as
         :meth:`link`. Nothing is recorded when either image is unknown (never added, or
@@ -60,8 +67,10 @@ class TrackBook:
         if stamp_a not in self._by_image or stamp_b not in self._by_image:
             return []
         if self.track_of(stamp_a, key_a) is None and self.track_of(stamp_b, key_b) is not None:
-            return self.link(stamp_b, key_b, uv_b, stamp_a, key_a, uv_a, kind)
-        return self.link(stamp_a, key_a, uv_a, stamp_b, key_b, uv_b, kind)
+            return self.link(stamp_b, key_b, uv_b, stamp_a, key_a, uv_a, kind,
+                             angle_b_rad, angle_a_rad)
+        return self.link(stamp_a, key_a, uv_a, stamp_b, key_b, uv_b, kind,
+                         angle_a_rad, angle_b_rad)
 
     def track_of(self, stamp_ns: int, key: FeatureKey) -> int | None:
         return self._by_image.get(stamp_ns, {}).get(key)
@@ -78,8 +87,11 @@ class TrackBook:
 
     def link(self, old_stamp: int, old_key: FeatureKey, old_uv: tuple[float, float],
              new_stamp: int, new_key: FeatureKey, new_uv: tuple[float, float],
-             kind: TieKind) -> list[TrackObservation]:
-        """Record a match between a stored image's feature and the new image's feature.
+             kind: TieKind, old_angle_rad: float = math.nan,
+             new_angle_rad: float = math.nan) -> list[TrackObservation]:
+        """Record a match between a stored image's feature and the new image's feature
+        (the angles: a line endpoint's segment direction in each image, see
+        :class:`TrackObservation`).
 
         Returns the observations this adds (none, one, or two for a new track).
         """
@@ -101,12 +113,15 @@ class TrackBook:
                 return []
             new_map[new_key] = track
             new_tracks.add(track)
-            return [TrackObservation(track, kind, new_stamp, float(new_uv[0]), float(new_uv[1]))]
+            return [TrackObservation(track, kind, new_stamp, float(new_uv[0]), float(new_uv[1]),
+                                     new_angle_rad)]
         track = self._next_id
         self._next_id += 1
         old_map[old_key] = track
         self._tracks_in_image[old_stamp].add(track)
         new_map[new_key] = track
         new_tracks.add(track)
-        return [TrackObservation(track, kind, old_stamp, float(old_uv[0]), float(old_uv[1])),
-                TrackObservation(track, kind, new_stamp, float(new_uv[0]), float(new_uv[1]))]
+        return [TrackObservation(track, kind, old_stamp, float(old_uv[0]), float(old_uv[1]),
+                                 old_angle_rad),
+                TrackObservation(track, kind, new_stamp, float(new_uv[0]), float(new_uv[1]),
+                                 new_angle_rad)]

@@ -490,7 +490,8 @@ def test_an_unaligned_image_is_predicted_from_its_priors_and_the_block_around_it
 
 def _pair(a: int, b: int, diff) -> _Matched:
     empty = np.zeros((0, 2))
-    return _Matched(a, b, empty, empty, [], None if diff is None else np.array(diff), 0.0)
+    return _Matched(a, b, empty, empty, [], empty[:, 0], empty[:, 0],
+                    None if diff is None else np.array(diff), 0.0)
 
 
 def test_a_predicted_turn_image_needs_two_pairs_that_put_it_in_one_place():

@@ -46,6 +46,26 @@ def test_simulated_images_get_precise_line_and_point_tracks(survey):
         assert out.stats.pv_blocks + out.stats.background_blocks == 6 * 7
 
 
+def test_line_endpoints_carry_their_segments_direction_and_points_none(survey):
+    """Each line endpoint's observation says its segment's direction in its image (the
+    adjustment weighs its error along and across the segment apart): the matched segments of
+    one track point the same way in every image (nadir, yaw 0 or 180: modulo pi)."""
+    sv, frames = survey
+    _, obs = _run(Frontend(), sv, frames)
+    lines = [o for o in obs if o.kind != TieKind.POINT]
+    assert lines and all(np.isfinite(o.line_angle_rad) for o in lines)
+    assert all(np.isnan(o.line_angle_rad) for o in obs if o.kind == TieKind.POINT)
+    by_track = {}
+    for o in lines:
+        by_track.setdefault(o.track_id, []).append(o.line_angle_rad)
+    spread = [np.degrees(np.ptp(np.angle(np.exp(2j * (np.array(a) - a[0]))) / 2))
+              for a in by_track.values() if len(a) > 1]
+    assert spread and np.percentile(spread, 95) < 5.0, np.percentile(spread, 95)
+    # Both panel edge directions are there: rows and the modules' short edges.
+    folded = np.degrees(np.array([o.line_angle_rad for o in lines])) % 180.0
+    assert ((folded < 20) | (folded > 160)).sum() > 50 and (abs(folded - 90) < 20).sum() > 50
+
+
 def test_refined_poses_are_used_for_earlier_images(survey):
     sv, frames = survey
     # The true poses: metres away from the GNSS priors (common offset), which the front end
@@ -271,7 +291,7 @@ def test_pairs_between_two_offset_families_wait_until_three_images_agree_on_the_
 
         def ties(key, stamp=stamp):
             return _Ties([('p', key)], [('p', stamp)], np.zeros((1, 2)), np.ones((1, 2)),
-                         [TieKind.POINT])
+                         [TieKind.POINT], np.full(1, np.nan), np.full(1, np.nan))
 
         pair_ties = [(SimpleNamespace(stamp_ns=10), ties(10), NeighbourStats(10, 0.8, True)),
                      (SimpleNamespace(stamp_ns=1), ties(1), NeighbourStats(1, 0.5, True))]

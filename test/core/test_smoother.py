@@ -269,6 +269,46 @@ def test_distorted_pixels_are_adjusted_undistorted_and_exported_as_observed(surv
     assert sum(e.aligned for e in sm.camera_estimates()) == len(survey.images)
 
 
+def test_line_endpoints_are_weighed_along_and_across_their_segment():
+    """A line endpoint's error lies along its segment (where LSD ends it), barely across: with
+    each observation's segment direction the adjustment weighs the two apart, and the cameras
+    come out closer to the truth than from the same pixels weighed alike (no direction)."""
+    sv = make_survey(strips=2, per_strip=9, points_per_m2=1.5, outlier_fraction=0.05,
+                     line_noise_px=(1.5, 0.1), seed=6)
+    config = dataclasses.replace(CONFIG, line_along_sigma_px=1.5, line_across_sigma_px=0.15)
+    errors = {}
+    for label, strip in (('direction', False), ('alike', True)):
+        images = [dataclasses.replace(im, observations=tuple(
+            dataclasses.replace(o, line_angle_rad=math.nan) for o in im.observations))
+            for im in sv.images] if strip else sv.images
+        sm = Smoother(config)
+        _run(dataclasses.replace(sv, images=tuple(images)), sm)
+        sm.refine()
+        rmse, rot = _errors(sv, sm)
+        errors[label] = (float(np.linalg.norm(rmse)), float(np.median(rot)))
+    assert errors['direction'][0] < 0.8 * errors['alike'][0], errors
+    assert errors['direction'][1] < 0.8 * errors['alike'][1], errors
+
+
+def test_a_line_endpoints_noise_whitens_along_and_across_its_segment():
+    """The noise model of a line endpoint at 30 deg: an error along the segment counts by the
+    along sigma, across it by the across one; a point's (and a direction unknown) by the
+    points' sigma."""
+    from pv_thermal_matcher.core.smoother import _PixelNoise
+
+    noise = _PixelNoise(SmootherConfig(pixel_sigma_px=0.8, line_along_sigma_px=2.0,
+                                       line_across_sigma_px=0.25), 2.0)
+    a = math.radians(30.0)
+    along, across = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
+    line = noise.of(TieKind.LINE_START, a).noise()
+    assert np.linalg.norm(line.whiten(along)) == pytest.approx(1 / 2.0, rel=1e-3)
+    assert np.linalg.norm(line.whiten(across)) == pytest.approx(1 / 0.25, rel=1e-3)
+    assert noise.of(TieKind.LINE_END, a + math.pi) is noise.of(TieKind.LINE_START, a)
+    for kind, angle in ((TieKind.POINT, a), (TieKind.LINE_END, math.nan)):
+        point = noise.of(kind, angle).noise()
+        assert np.linalg.norm(point.whiten(along)) == pytest.approx(1 / 0.8)
+
+
 def test_release_freed_memory_hands_fragmented_heap_back():
     """What finish() does after the global LM: freed heap stays mapped until trimmed."""
     import resource
