@@ -173,6 +173,8 @@ matcher_node:
     smoother.line_along_sigma_px: 1.0
     # a line endpoint's sigma across its segment
     smoother.line_across_sigma_px: 0.25
+    # where: 'last' (refinement), 'all' (solves), 'none'
+    smoother.line_directions: 'last'
     # Cauchy kernel width in sigmas (held to 20 % outliers, platform)
     smoother.cauchy_k_sigma: 2.0
     # times the fix's sigma; GNSS error is correlated: keep >= 1

@@ -539,6 +539,9 @@ class SmootherConfig:
     # along, 0.13 px across, its SIFT points with 0.37/0.45 px in u/v (session 27).
     line_along_sigma_px: float = 1.0  # a line endpoint's sigma along its segment
     line_across_sigma_px: float = 0.25  # a line endpoint's sigma across its segment
+    # Where those two weigh: 'last' (the last refinement, as the GNSS and attitude states; the
+    # windows and the refinements the cuts and the pass judge weigh alike), 'all', 'none'.
+    line_directions: str = 'last'  # where: 'last' (refinement), 'all' (solves), 'none'
     cauchy_k_sigma: float = 2.0  # Cauchy kernel width in sigmas (held to 20 % outliers, platform)
     gnss_sigma_scale: float = 1.0  # times the fix's sigma; GNSS error is correlated: keep >= 1
     gnss_sigma_min_m: float = 0.5  # floor of the GNSS position sigma per axis
@@ -704,6 +707,7 @@ class SmootherConfig:
         check_range(self, 'refine_gnss_increment_max_turn_deg', 0.0, 180.0)
         check_choice(self, 'refine_gnss_model', ('walk', 'increments'))
         check_choice(self, 'refine_attitude_model', ('priors', 'bias'))
+        check_choice(self, 'line_directions', ('last', 'all', 'none'))
         check_range(self, 'gnss_sigma_scale', 0.1, 100.0)
         check_range(self, 'attitude_sigma_scale', 0.1, 1000.0)
         check_range(self, 'refine_attitude_sigma_scale', 0.1, 1000.0)

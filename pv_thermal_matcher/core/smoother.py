@@ -41,6 +41,7 @@ optical axes (x right, y down, z forward).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import re
@@ -123,6 +124,8 @@ class _Priors:
     # ... and the attitude error as states (_add_attitude_bias, the last refinement): white
     # sigma, bias sigma roll/pitch and yaw (deg), bias correlation time (s); None: the priors
     attitude_bias: tuple[float, float, float, float] | None = None
+    # a line endpoint weighed along and across its segment (_PixelNoise); False: alike
+    line_directions: bool = False
 
 
 @dataclass
@@ -369,8 +372,13 @@ class Smoother:
         self._cals: dict[CameraIntrinsics, gtsam.Cal3_S2] = {}
         # Per kernel width (the normal one, and a wide one for a graduated start when an image
         # has only its prior): the points' noise, and a line endpoint's per direction bin.
-        self._pixel_noise = _PixelNoise(config, config.cauchy_k_sigma)
-        self._pixel_noise_wide = _PixelNoise(config, config.cauchy_k_sigma * 10.0)
+        # Indexed by whether the solve weighs a line endpoint by its direction.
+        alike = dataclasses.replace(config, line_along_sigma_px=config.pixel_sigma_px,
+                                    line_across_sigma_px=config.pixel_sigma_px)
+        self._pixel_noise = (_PixelNoise(alike, config.cauchy_k_sigma),
+                             _PixelNoise(config, config.cauchy_k_sigma))
+        self._pixel_noise_wide = (_PixelNoise(alike, config.cauchy_k_sigma * 10.0),
+                                  _PixelNoise(config, config.cauchy_k_sigma * 10.0))
         self._landmark_noise = gtsam.noiseModel.Isotropic.Sigma(3, config.landmark_prior_sigma_m)
         # link_pair: per camera, pixel -> track (built on demand); merged track -> survivor
         self._pixel_index: dict[int, dict[tuple[int, int], int]] = {}
@@ -667,7 +675,8 @@ class Smoother:
                     resolve=False, priors=_Priors(increments=True, increment_sigma_m=(
                         cfg.gnss_increment_sigma_m, cfg.gnss_increment_sigma_up_m),
                                                   increment_max_turn_deg=180.0,
-                                                  attitude_scale=cfg.attitude_sigma_scale))
+                                                  attitude_scale=cfg.attitude_sigma_scale,
+                                                  line_directions=cfg.line_directions == 'all'))
 
     # ------------------------------------------------------------------------------------------
     # The guided second pass (core.densify): ties between images already in the block
@@ -1120,7 +1129,9 @@ class Smoother:
             attitude_bias=(cfg.refine_attitude_white_sigma_deg,
                            cfg.refine_attitude_bias_sigma_deg,
                            cfg.refine_attitude_bias_sigma_yaw_deg, cfg.refine_attitude_bias_tau_s
-                           ) if increments and cfg.refine_attitude_model == 'bias' else None)
+                           ) if increments and cfg.refine_attitude_model == 'bias' else None,
+            line_directions=cfg.line_directions == 'all'
+            or (cfg.line_directions == 'last' and increments))
         self._solve(free, chosen, up, wide=wide, lm=lm, resolve=True, priors=priors)
         picked = set(chosen)
         rest = [tid for tid in tids if tid not in picked]
@@ -1253,7 +1264,7 @@ class Smoother:
             self._add_attitude_bias(graph, values, free, free_set, priors.attitude_bias)
         if priors.relative_attitude_sigma_deg > 0 and priors.attitude_bias is None:
             self._add_relative_attitudes(graph, free, free_set, priors.relative_attitude_sigma_deg)
-        noise = self._pixel_noise_wide if wide else self._pixel_noise
+        noise = (self._pixel_noise_wide if wide else self._pixel_noise)[priors.line_directions]
         fixed: dict[int, gtsam.PinholeCameraCal3_S2] = {}
         used: list[tuple[int, int]] = []  # (track id, observation index) per projection
         for tid in tids:

@@ -271,23 +271,30 @@ def test_distorted_pixels_are_adjusted_undistorted_and_exported_as_observed(surv
 
 def test_line_endpoints_are_weighed_along_and_across_their_segment():
     """A line endpoint's error lies along its segment (where LSD ends it), barely across: with
-    each observation's segment direction the adjustment weighs the two apart, and the cameras
-    come out closer to the truth than from the same pixels weighed alike (no direction)."""
+    each observation's segment direction the last refinement weighs the two apart, and the
+    cameras come out closer to the truth than from the same pixels weighed alike (no
+    direction, or ``line_directions: none``, which is the same solve)."""
     sv = make_survey(strips=2, per_strip=9, points_per_m2=1.5, outlier_fraction=0.05,
                      line_noise_px=(1.5, 0.1), seed=6)
     config = dataclasses.replace(CONFIG, line_along_sigma_px=1.5, line_across_sigma_px=0.15)
-    errors = {}
-    for label, strip in (('direction', False), ('alike', True)):
+    errors, poses = {}, {}
+    for label, strip, where in (('direction', False, 'last'), ('everywhere', False, 'all'),
+                                ('alike', True, 'last'), ('none', False, 'none')):
         images = [dataclasses.replace(im, observations=tuple(
             dataclasses.replace(o, line_angle_rad=math.nan) for o in im.observations))
             for im in sv.images] if strip else sv.images
-        sm = Smoother(config)
+        sm = Smoother(dataclasses.replace(config, line_directions=where))
         _run(dataclasses.replace(sv, images=tuple(images)), sm)
         sm.refine()
         rmse, rot = _errors(sv, sm)
         errors[label] = (float(np.linalg.norm(rmse)), float(np.median(rot)))
-    assert errors['direction'][0] < 0.8 * errors['alike'][0], errors
-    assert errors['direction'][1] < 0.8 * errors['alike'][1], errors
+        poses[label] = np.array([e.pose.position_enu_m for e in sm.camera_estimates()])
+    for label in ('direction', 'everywhere'):
+        assert errors[label][0] < 0.8 * errors['alike'][0], errors
+        assert errors[label][1] < 0.8 * errors['alike'][1], errors
+    assert np.abs(poses['none'] - poses['alike']).max() < 1e-9
+    with pytest.raises(ConfigError, match='line_directions'):
+        SmootherConfig(line_directions='some')
 
 
 def test_a_line_endpoints_noise_whitens_along_and_across_its_segment():
