@@ -182,10 +182,13 @@ class _PixelNoise:
         self._across = config.line_across_sigma_px
         self.point = gtsam.noiseModel.Robust.Create(
             self._kernel, gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma_px))
+        # weighed alike: the points' model itself, so such a solve is the one before the
+        # directions bit for bit (a rotated isotropic model rounds differently)
+        self._alike = self._along == self._across == config.pixel_sigma_px
         self._lines: dict[int, gtsam.noiseModel.Robust] = {}
 
     def of(self, kind: TieKind, angle_rad: float) -> gtsam.noiseModel.Robust:
-        if kind == TieKind.POINT or not math.isfinite(angle_rad):
+        if self._alike or kind == TieKind.POINT or not math.isfinite(angle_rad):
             return self.point
         b = int(round(math.degrees(angle_rad))) % 180
         model = self._lines.get(b)
