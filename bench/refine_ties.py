@@ -11,10 +11,14 @@ scores the cameras with the evaluator. ``--ties``:
 * ``perfect``: the clean tracks re-made as exact projections of their mean surface point plus
   Gaussian noise (``--noise-px``): the same track structure with perfect association.
 
-The priors get the simulator's default sensor sigmas (the run's bag is not read). Prints the
-camera errors after the best-fit similarity, the mean rotation error vector (a common tilt shows
-there) and the reprojection RMS of the estimate against that of the truth poses with the same
-tracks: equal costs with different poses mean the tie points cannot tell them apart.
+A line endpoint keeps its segment direction from the CSV (``line_angle_rad``; a run from before
+that column has none, and every observation is then weighed as a point), so the smoother weighs
+it along and across its segment as the run did (``--smoother '{"line_directions": "none"}'``
+weighs all alike). The priors get the simulator's default sensor sigmas (the run's bag is not
+read). Prints the camera errors after the best-fit similarity, the mean rotation error vector (a
+common tilt shows there) and the reprojection RMS of the estimate against that of the truth poses
+with the same tracks: equal costs with different poses mean the tie points cannot tell them
+apart.
 
     nice -n 10 .venv/bin/python bench/refine_ties.py RUN --truth TRUTH --ties clean [--images 340]
 """
@@ -81,6 +85,7 @@ def run(run_dir: Path, truth_dir: Path, ties: str, *, images: int, noise_px: flo
     tid = np.array([r.track_id for r in rows])
     st = np.array([r.stamp_ns for r in rows])
     uv = np.array([[r.u_px, r.v_px] for r in rows], dtype=np.float64).reshape(-1, 2)
+    angle = np.array([r.line_angle_rad for r in rows], dtype=np.float64)
     good, mean = _surface_points(truth, tid, st, uv, wrong_m)
     keep = np.ones(len(tid), bool) if ties == 'raw' else good
     if ties == 'perfect':
@@ -92,8 +97,10 @@ def run(run_dir: Path, truth_dir: Path, ties: str, *, images: int, noise_px: flo
                 uv[i] = proj + rng.normal(0.0, noise_px, proj.shape)
     by_image = defaultdict(list)
     for k in np.flatnonzero(keep):
-        by_image[int(st[k])].append(TrackObservation(int(tid[k]), TieKind.POINT, int(st[k]),
-                                                     float(uv[k, 0]), float(uv[k, 1])))
+        line = bool(np.isfinite(angle[k]))
+        by_image[int(st[k])].append(TrackObservation(
+            int(tid[k]), TieKind.LINE_START if line else TieKind.POINT, int(st[k]),
+            float(uv[k, 0]), float(uv[k, 1]), float(angle[k])))
     sensors = SensorConfig()
     sigma, att = np.asarray(sensors.gnss_sigma_m), sensors.attitude_sigma_deg
     sm = Smoother(SmootherConfig(**smoother))
@@ -104,6 +111,7 @@ def run(run_dir: Path, truth_dir: Path, ties: str, *, images: int, noise_px: flo
     sm.batch_adjust()
     est = sm.camera_estimates()
     out = {'ties': ties, 'images': len(stamps), 'observations': int(keep.sum()),
+           'line_endpoints': int((keep & np.isfinite(angle)).sum()),
            'wrong_dropped': int((~good).sum()) if ties != 'raw' else 0,
            'cpu_s': round(time.process_time() - t0, 1)}
     cams = camera_errors(truth, [e.stamp_ns for e in est], [e.pose for e in est])

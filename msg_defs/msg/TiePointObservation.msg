@@ -7,3 +7,8 @@ builtin_interfaces/Time stamp
 # u to the right, v down, in the intrinsics of the image's camera_info (distorted image).
 float32 u_px
 float32 v_px
+
+# For a line endpoint (TiePoint KIND_LINE_START / KIND_LINE_END): the direction of its segment in
+# this image, radians from +u toward +v, in [0, pi). An endpoint is located well across its
+# segment and poorly along it: weigh its error along and across this direction. NaN for a point.
+float32 line_angle_rad

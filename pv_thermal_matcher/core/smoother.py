@@ -202,6 +202,15 @@ class _PixelNoise:
         return model
 
 
+def _line_angle(angle_rad: float) -> float:
+    """A stored segment direction as exported: modulo pi in [0, pi); the one NaN for none (a
+    point costs no float object in the millions of observations of an export)."""
+    if not math.isfinite(angle_rad):
+        return math.nan
+    folded = angle_rad % math.pi
+    return 0.0 if folded >= math.pi else folded  # -1e-17 % pi rounds to pi
+
+
 class _Track:
     """One tie track, its observations in compact arrays (not a Python object per
     observation: at the paper's 3767 images that is millions of them)."""
@@ -425,7 +434,8 @@ class Smoother:
             keep = [k for k, a in enumerate(t.active) if a or not active_only]
             if not keep:
                 continue
-            obs = tuple(Observation(self._cams[t.cams[k]].stamp_ns, *t.raw_at(k)) for k in keep)
+            obs = tuple(Observation(self._cams[t.cams[k]].stamp_ns, *t.raw_at(k),
+                                    _line_angle(t.angles[k])) for k in keep)
             acc = sums.get(tid)
             rms = math.sqrt(acc[0] / acc[1]) if acc else float('nan')
             out.append(TiePoint(tid, t.kind, obs, None if t.point is None else t.point.copy(),

@@ -7,6 +7,7 @@ in the local ENU world frame in metres, rotations are ``enu_from_optical`` (see 
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,11 +72,16 @@ class TieKind(enum.IntEnum):
 
 @dataclass(frozen=True, slots=True)
 class Observation:
-    """One observation of a track: image stamp and pixel (OpenCV convention)."""
+    """One observation of a track: image stamp and pixel (OpenCV convention).
+
+    ``line_angle_rad``: for a line endpoint, the direction of its segment in this image (rad,
+    from +u toward +v, in [0, pi)), the adjustment's axes for the endpoint's error along and
+    across the segment; NaN for a point, or when unknown."""
 
     stamp_ns: int
     u_px: float
     v_px: float
+    line_angle_rad: float = math.nan
 
 
 @dataclass(frozen=True)

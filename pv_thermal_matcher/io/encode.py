@@ -160,8 +160,8 @@ def tie_point_msg(tp: TiePoint) -> Any:
         track_id=int(tp.track_id), kind=int(tp.kind), triangulated=triangulated,
         position=_t('geometry_msgs/msg/Point')(x=xyz[0], y=xyz[1], z=xyz[2]),
         reprojection_rms_px=float(tp.reprojection_rms_px),
-        observations=[obs_t(stamp=time_msg(o.stamp_ns), u_px=float(o.u_px), v_px=float(o.v_px))
-                      for o in tp.observations])
+        observations=[obs_t(stamp=time_msg(o.stamp_ns), u_px=float(o.u_px), v_px=float(o.v_px),
+                            line_angle_rad=float(o.line_angle_rad)) for o in tp.observations])
 
 
 def tie_point_array_msg(image_stamp_ns: int, tie_points: Iterable[TiePoint], *, stamp_ns: int,
@@ -237,7 +237,7 @@ def diagnostic_array_msg(stamp_ns: int, *, name: str, hardware_id: str, level: i
 # encapsulation header; strings as uint32 length (with NUL) + bytes + NUL.
 
 _TIE_POINT_HEAD = struct.Struct('<QBB6xdddfI')  # track_id .. observation count, 48 bytes
-_OBSERVATION = 'iIff'  # stamp (sec, nanosec), u_px, v_px: 16 bytes, 4-aligned
+_OBSERVATION = 'iIfff'  # stamp (sec, nanosec), u_px, v_px, line_angle_rad: 20 bytes, 4-aligned
 _POSE = struct.Struct('<7d')
 
 
@@ -283,7 +283,7 @@ def tie_point_array_cdr(image_stamp_ns: int, tie_points: Iterable[TiePoint], *, 
     w.u32(len(tps))
     nan3 = (math.nan, math.nan, math.nan)
     for tp in tps:
-        w.align(8)  # a TiePoint's size is a multiple of 8: only the first one needs padding
+        w.align(8)  # a TiePoint starts 8-aligned (its float64 position)
         pos = tp.position_enu_m
         triangulated = pos is not None and bool(np.isfinite(pos).all())
         obs = tp.observations
@@ -292,7 +292,8 @@ def tie_point_array_cdr(image_stamp_ns: int, tie_points: Iterable[TiePoint], *, 
                                       float(tp.reprojection_rms_px), len(obs))
         if obs:
             w.buf += struct.pack('<' + _OBSERVATION * len(obs), *(
-                v for o in obs for v in (o.stamp_ns // _NS, o.stamp_ns % _NS, o.u_px, o.v_px)))
+                v for o in obs
+                for v in (o.stamp_ns // _NS, o.stamp_ns % _NS, o.u_px, o.v_px, o.line_angle_rad)))
     return bytes(w.buf)
 
 

@@ -5,7 +5,11 @@
   x right, y down, z forward) into local ENU; the altitude is ellipsoidal like NavSatFix. More
   columns may follow the contract's (readers keep them in ``CameraRow.extra``).
 * ``tie_points.csv``: header ``track_id,stamp_ns,u_px,v_px``, one row per observation; pixels in
-  the OpenCV convention (centres at integers) in the intrinsics of the bag's camera_info.
+  the OpenCV convention (centres at integers) in the intrinsics of the bag's camera_info. A
+  fifth column ``line_angle_rad`` follows: for a line endpoint the direction of its segment in
+  that image (rad from +u toward +v, in [0, pi)), empty for a point. An adjuster weighs the
+  endpoint along and across it (the truth error is ~4x larger along; ``SmootherConfig``'s
+  ``line_along_sigma_px`` / ``line_across_sigma_px``). Readers take files without it (NaN).
 
 ``stamp_ns`` is the image's header stamp in integer nanoseconds, exactly as in the bag. Values are
 written with enough digits for sub-millimetre positions (1e-10 deg ~ 0.01 mm) and 1e-3 px.
@@ -14,6 +18,7 @@ written with enough digits for sub-millimetre positions (1e-10 deg ~ 0.01 mm) an
 from __future__ import annotations
 
 import csv
+import math
 from array import array
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -33,6 +38,7 @@ from ..core.types import TiePoint
 CAMERAS_COLUMNS = ('stamp_ns', 'latitude_deg', 'longitude_deg', 'altitude_m', 'qx', 'qy', 'qz',
                    'qw')
 TIE_POINTS_COLUMNS = ('track_id', 'stamp_ns', 'u_px', 'v_px')
+LINE_ANGLE_COLUMN = 'line_angle_rad'  # after the contract's columns; empty for a point
 
 
 @dataclass(frozen=True)
@@ -68,6 +74,7 @@ class TieRow:
     stamp_ns: int
     u_px: float
     v_px: float
+    line_angle_rad: float = math.nan  # a line endpoint's segment direction, [0, pi); NaN: a point
 
 
 def camera_rows(stamps_ns: Iterable[int], poses: Iterable[CameraPose], enu: EnuFrame
@@ -91,7 +98,7 @@ def camera_rows(stamps_ns: Iterable[int], poses: Iterable[CameraPose], enu: EnuF
 def iter_tie_rows(tie_points: Iterable[TiePoint]) -> Iterator[TieRow]:
     """One TieRow per observation of each tie point, in track order, lazily (millions of them
     at thousands of images: write them without holding them)."""
-    return (TieRow(tp.track_id, o.stamp_ns, o.u_px, o.v_px)
+    return (TieRow(tp.track_id, o.stamp_ns, o.u_px, o.v_px, o.line_angle_rad)
             for tp in tie_points for o in tp.observations)
 
 
@@ -117,13 +124,16 @@ def write_cameras_csv(path: str | Path, rows: Iterable[CameraRow],
 
 
 def write_tie_points_csv(path: str | Path, rows: Iterable[TieRow]) -> int:
-    """Write tie_points.csv; returns the number of observations."""
+    """Write tie_points.csv (the contract's columns and ``line_angle_rad``); returns the number
+    of observations."""
     n = 0
     with open(path, 'w', newline='') as f:
         w = csv.writer(f)
-        w.writerow(TIE_POINTS_COLUMNS)
+        w.writerow(TIE_POINTS_COLUMNS + (LINE_ANGLE_COLUMN,))
         for r in rows:
-            w.writerow([int(r.track_id), int(r.stamp_ns), f'{r.u_px:.3f}', f'{r.v_px:.3f}'])
+            a = r.line_angle_rad
+            w.writerow([int(r.track_id), int(r.stamp_ns), f'{r.u_px:.3f}', f'{r.v_px:.3f}',
+                        f'{a:.5f}' if math.isfinite(a) else ''])
             n += 1
     return n
 
@@ -160,13 +170,15 @@ def read_cameras_csv(path: str | Path) -> list[CameraRow]:
     return out
 
 
-def _tie_values(path: str | Path) -> Iterator[tuple[int, int, float, float]]:
-    """(track_id, stamp_ns, u_px, v_px) per row of a tie_points.csv, in file order;
-    InputError naming the line on bad values."""
+def _tie_values(path: str | Path) -> Iterator[tuple[int, int, float, float, float]]:
+    """(track_id, stamp_ns, u_px, v_px, line_angle_rad) per row of a tie_points.csv, in file
+    order (NaN angle: a point, or a file without the column); InputError naming the line on bad
+    values."""
     for line, row in _read(path, TIE_POINTS_COLUMNS):
         try:
+            angle = row.get(LINE_ANGLE_COLUMN) or ''
             yield (int(row['track_id']), int(row['stamp_ns']), float(row['u_px']),
-                   float(row['v_px']))
+                   float(row['v_px']), float(angle) if angle.strip() else math.nan)
         except (TypeError, ValueError) as exc:
             msg = f'{path}:{line}: bad value ({exc})'
             raise InputError(msg) from exc
@@ -177,7 +189,7 @@ def read_tie_points_arrays(path: str | Path) -> tuple[np.ndarray, np.ndarray, np
     order, without an object per row (millions of them at thousands of images: the report
     once took 0.7 GB for them); InputError naming the line on bad values."""
     track, stamp, uv = array('q'), array('q'), array('d')
-    for t, st, u, v in _tie_values(path):
+    for t, st, u, v, _ in _tie_values(path):
         track.append(t)
         stamp.append(st)
         uv.extend((u, v))

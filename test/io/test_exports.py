@@ -1,5 +1,7 @@
 """The export contract: cameras.csv and tie_points.csv write and read back exactly."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -45,14 +47,19 @@ def test_extra_columns_are_kept(tmp_path):
 
 
 def test_tie_points_csv_round_trip(tmp_path):
-    obs = (Observation(10, 1.25, 2.5), Observation(20, 3.0, 4.0))
+    obs = (Observation(10, 1.25, 2.5, 0.5), Observation(20, 3.0, 4.0, 3.125))
     tps = [TiePoint(7, TieKind.LINE_START, obs),
            TiePoint(8, TieKind.POINT, (Observation(20, 100.125, 200.0),))]
     path = tmp_path / 'tie_points.csv'
     assert write_tie_points_csv(path, tie_rows(tps)) == 3
-    assert path.read_text().splitlines()[0] == ','.join(TIE_POINTS_COLUMNS)
-    assert [(r.track_id, r.stamp_ns, r.u_px, r.v_px) for r in read_tie_points_csv(path)] == [
+    lines = path.read_text().splitlines()
+    assert lines[0] == ','.join(TIE_POINTS_COLUMNS) + ',line_angle_rad'
+    assert lines[3].endswith(',')  # a point has no segment direction
+    rows = read_tie_points_csv(path)
+    assert [(r.track_id, r.stamp_ns, r.u_px, r.v_px) for r in rows] == [
         (7, 10, 1.25, 2.5), (7, 20, 3.0, 4.0), (8, 20, 100.125, 200.0)]
+    assert [r.line_angle_rad for r in rows[:2]] == [0.5, 3.125] and math.isnan(
+        rows[2].line_angle_rad)
     # The lazy rows write the same file; the array reader gives the same values.
     lazy = tmp_path / 'lazy.csv'
     assert write_tie_points_csv(lazy, iter_tie_rows(tps)) == 3
@@ -60,6 +67,17 @@ def test_tie_points_csv_round_trip(tmp_path):
     track, stamp, uv = read_tie_points_arrays(path)
     assert track.tolist() == [7, 7, 8] and stamp.tolist() == [10, 20, 20]
     assert uv.tolist() == [[1.25, 2.5], [3.0, 4.0], [100.125, 200.0]]
+
+
+def test_tie_points_csv_without_the_line_direction_reads_as_points(tmp_path):
+    path = tmp_path / 'tie_points.csv'
+    path.write_text('track_id,stamp_ns,u_px,v_px\n1,2,3.5,4\n')
+    (row,) = read_tie_points_csv(path)
+    assert (row.track_id, row.stamp_ns, row.u_px, row.v_px) == (1, 2, 3.5, 4.0)
+    assert math.isnan(row.line_angle_rad)
+    path.write_text('track_id,stamp_ns,u_px,v_px,line_angle_rad\n1,2,3.5,4,x\n')
+    with pytest.raises(InputError, match=':2'):
+        read_tie_points_csv(path)
 
 
 def test_bad_files_raise_input_error_naming_the_problem(tmp_path):

@@ -1,6 +1,7 @@
 """io/mcap_log.py writes rosbag2-compatible MCAP that rclpy, rosbags and a killed writer's reader
 all read back."""
 
+import math
 import signal
 import subprocess
 import sys
@@ -35,8 +36,10 @@ def make_frame_result(k: int, n_points: int = 5) -> FrameResult:
     rng = np.random.default_rng(k)
     tps = tuple(
         TiePoint(track_id=1000 * k + i, kind=TieKind(i % 3),
-                 observations=(Observation(stamp - S, float(rng.uniform(0, 640)), 10.5),
-                               Observation(stamp, 320.25, float(rng.uniform(0, 512)))),
+                 observations=(Observation(stamp - S, float(rng.uniform(0, 640)), 10.5,
+                                           0.25 * i if i % 3 else math.nan),
+                               Observation(stamp, 320.25, float(rng.uniform(0, 512)),
+                                           0.25 * i + 0.125 if i % 3 else math.nan)),
                  position_enu_m=None if i == 0 else rng.normal(size=3),
                  reprojection_rms_px=0.5 if i else float('nan'))
         for i in range(n_points))
@@ -85,6 +88,8 @@ def test_log_reads_back_with_rclpy_and_has_rosbag2_metadata(tmp_path):
                                results[0].tie_points[1].position_enu_m)
     obs = first.tie_points[2].observations[1]
     assert obs.u_px == 320.25 and obs.stamp.sec == (T0 + S) // S
+    assert obs.line_angle_rad == 0.625  # a line endpoint's segment direction; NaN for a point
+    assert math.isnan(first.tie_points[0].observations[0].line_angle_rad)
 
     stats = [deserialize_message(m.data, FrameStatsMsg) for m in msgs
              if m.topic == 'matcher/frame_stats']

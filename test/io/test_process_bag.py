@@ -77,6 +77,30 @@ def test_tie_points_mcap_holds_the_frame_outputs_and_the_final_survey(run):
     assert len(stats) >= IMAGES
 
 
+def test_line_endpoints_carry_their_segment_direction_in_the_csv_and_the_mcap(run):
+    from pv_thermal_matcher.io import encode
+
+    out, _ = run
+    messages, _ = read_mcap_log(out / 'tie_points.mcap')
+    topic = encode.DEFAULT_OUTPUT_TOPICS['final_tie_points'][0]
+    (final,) = [encode.deserialize(m.data, encode.TIE_POINT_ARRAY) for m in messages
+                if m.topic == topic]
+    kinds = {tp.track_id: tp.kind for tp in final.tie_points}
+    angles = {(tp.track_id, o.stamp.sec * 10**9 + o.stamp.nanosec): o.line_angle_rad
+              for tp in final.tie_points for o in tp.observations}
+    rows = read_tie_points_csv(out / 'tie_points.csv')
+    line = np.array([kinds[r.track_id] != 0 for r in rows])
+    csv_angle = np.array([r.line_angle_rad for r in rows])
+    assert line.mean() > 0.5  # the sample's first images see PV only: endpoints, no points
+    assert np.isnan(csv_angle[~line]).all()
+    assert np.isfinite(csv_angle[line]).all()
+    assert (csv_angle[line] >= 0).all() and (csv_angle[line] < np.pi).all()
+    # The message's float32 carries the CSV's value (written to 1e-5 rad).
+    msg_angle = np.array([angles[(r.track_id, r.stamp_ns)] for r in rows])
+    np.testing.assert_allclose(msg_angle[line], csv_angle[line], atol=1e-5)
+    assert np.isnan(msg_angle[~line]).all()
+
+
 def test_colmap_model_loads_in_colmap_with_the_right_poses(run):
     pycolmap = pytest.importorskip('pycolmap')
     out, result = run
