@@ -37,6 +37,8 @@ matcher_node:
     frontend.lines.min_length_px: 15.0
     # longest kept: bounds LBD time
     frontend.lines.max_lines: 600
+    # frontend.lines.endpoint_refine_px (float; see PipelineConfig)
+    frontend.lines.endpoint_refine_px: 0.0
     # frontend.points.max_points (int; see PipelineConfig)
     frontend.points.max_points: 1500
     # OpenCV default 0.04; thermal ground texture is faint

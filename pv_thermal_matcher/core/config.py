@@ -180,8 +180,16 @@ class LineConfig:
     edge_support_min: float = 0.6  # fraction of a segment's samples on (dilated) Canny edges
     min_length_px: float = 15.0
     max_lines: int = 600  # longest kept: bounds LBD time
+    # Each end moved along its segment to where the edge's gradient across it falls to half its
+    # level inside the segment (a blurred corner's gradient falls to half at the corner under
+    # any symmetric blur; LSD ends 1.5-3 px short of it), searched up to this far beyond LSD's
+    # end (px). 0 (default): LSD's ends. 3.5 halves the endpoints' truth error along their
+    # segment and helps the small surveys, but made utility seed 2 (1000 images) worse
+    # (README, Limits, session 28).
+    endpoint_refine_px: float = 0.0
 
     def __post_init__(self) -> None:
+        check_range(self, 'endpoint_refine_px', 0.0, 10.0)
         check_range(self, 'canny_low', 0.0, 1000.0)
         check_range(self, 'canny_high', 0.0, 1000.0)
         check_range(self, 'edge_support_min', 0.0, 1.0)

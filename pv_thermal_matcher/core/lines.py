@@ -85,6 +85,64 @@ def edge_support(segments_px: np.ndarray, edges: np.ndarray, samples: int = 16) 
     return (edges[v, u] > 0).mean(axis=1)
 
 
+_STEP_PX = 0.25  # sampling step along a segment for the endpoint refinement
+_START_PX = 1.0  # the walk outward starts this far inside LSD's end (LSD ends short, rarely long)
+_INSIDE_PX = (2.0, 6.0)  # the edge's level: its median gradient this far inside each end
+
+
+def refine_endpoints(gray: np.ndarray, segments_px: np.ndarray, reach_px: float) -> np.ndarray:
+    """Segments (N, 4) with each end moved along its line to where the gradient across the line
+    falls to half its level inside the segment (bilinear Sobel samples every ``_STEP_PX``, a
+    0.75 px running mean), walking outward from ``_START_PX`` inside LSD's end up to
+    ``reach_px`` beyond it; an end without that crossing (the edge goes on, or leaves the image)
+    stays where LSD put it.
+
+    LSD ends a segment where its pixels' gradient directions stop agreeing, which near a
+    blurred corner is 1.5-3 px inside it depending on the direction and the contrast (measured
+    on the simulator's images); under any symmetric blur the gradient across a straight edge
+    that ends at a corner falls to half at the corner itself."""
+    if len(segments_px) == 0 or reach_px <= 0:
+        return segments_px
+    img = gray.astype(np.float32)
+    gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3)
+    seg = segments_px.reshape(-1, 2, 2)
+    d = seg[:, 1] - seg[:, 0]
+    length = np.linalg.norm(d, axis=1)
+    d = d / np.maximum(length, 1e-9)[:, None]
+    normal = np.stack([-d[:, 1], d[:, 0]], axis=1)
+    # s: distance outward from the end (negative: inside the segment)
+    s = np.arange(-_INSIDE_PX[1], reach_px + 2.0 + 1e-9, _STEP_PX)
+    out = seg.copy()
+    for end, outward in ((0, -d), (1, d)):
+        q = seg[:, end, None, :] + s[None, :, None] * outward[:, None, :]  # (N, S, 2)
+        mx = q[..., 0].astype(np.float32)
+        my = q[..., 1].astype(np.float32)
+        sx = cv2.remap(gx, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                       borderValue=np.nan)
+        sy = cv2.remap(gy, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                       borderValue=np.nan)
+        g = np.abs(sx * normal[:, None, 0] + sy * normal[:, None, 1])  # (N, S)
+        inside = (s >= -_INSIDE_PX[1]) & (s <= -_INSIDE_PX[0])
+        level = np.median(g[:, inside], axis=1)
+        # a 3-sample running mean along the line (0.75 px) against the noise
+        gs = np.concatenate([g[:, :1], (g[:, :-2] + g[:, 1:-1] + g[:, 2:]) / 3.0, g[:, -1:]],
+                            axis=1)
+        gi = gs / level[:, None]
+        walk = (s >= -_START_PX) & (s <= reach_px)
+        below = ~(gi >= 0.5) & walk[None, :]  # NaN (off the image) counts as below
+        k0 = np.argmax(below, axis=1)  # the first sample below half, walking outward
+        rows = np.arange(len(seg))
+        g1, g0 = gi[rows, k0], gi[rows, np.maximum(k0 - 1, 0)]
+        ok = (below.any(axis=1) & (s[k0] > -_START_PX) & np.isfinite(g1) & np.isfinite(level)
+              & (level > 0) & (length > 2 * _INSIDE_PX[1]))
+        # ok: a crossing within reach, above half where the walk starts, on the image
+        with np.errstate(divide='ignore', invalid='ignore'):
+            cross = s[np.maximum(k0 - 1, 0)] + (g0 - 0.5) / (g0 - g1) * _STEP_PX
+        out[ok, end] = seg[ok, end] + cross[ok, None] * outward[ok]
+    return out.reshape(-1, 4)
+
+
 def detect_lines(gray: np.ndarray, mask: np.ndarray | None = None,
                  config: LineConfig = LineConfig()) -> LineFeatures:
     """Canny + LSD + LBD on ``gray`` (H, W) uint8, keeping segments whose midpoint lies in
@@ -114,6 +172,7 @@ def detect_lines(gray: np.ndarray, mask: np.ndarray | None = None,
         return LineFeatures.empty()
     length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
     seg = seg[np.argsort(-length, kind='stable')[:config.max_lines]]
+    seg = refine_endpoints(gray, seg, config.endpoint_refine_px)
     keylines, desc = lbd.compute(gray, [_keyline(i, s) for i, s in enumerate(seg)])
     if desc is None or len(keylines) == 0:
         return LineFeatures.empty()

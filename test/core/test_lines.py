@@ -1,10 +1,11 @@
 """Line features: Canny-supported LSD segments with LBD descriptors."""
 
+import cv2
 import numpy as np
 from synthetic_scenes import panel_grid
 
 from pv_thermal_matcher.core.config import LineConfig
-from pv_thermal_matcher.core.lines import LBD_BYTES, detect_lines, edge_support
+from pv_thermal_matcher.core.lines import LBD_BYTES, detect_lines, edge_support, refine_endpoints
 
 
 def test_panel_edges_become_segments_with_descriptors():
@@ -30,8 +31,9 @@ def test_segments_outside_the_mask_are_dropped():
 
 def test_max_lines_keeps_the_longest():
     gray = panel_grid()
-    few = detect_lines(gray, config=LineConfig(max_lines=10))
-    all_lines = detect_lines(gray)
+    # LSD's lengths choose (the ends are refined after the choice)
+    few = detect_lines(gray, config=LineConfig(max_lines=10, endpoint_refine_px=0.0))
+    all_lines = detect_lines(gray, config=LineConfig(endpoint_refine_px=0.0))
     assert len(few) == 10
     assert few.lengths_px().min() >= np.sort(all_lines.lengths_px())[-10] - 1e-6
 
@@ -47,3 +49,55 @@ def test_edge_support_counts_samples_on_edges():
     edges[10, :] = 255
     seg = np.array([[0.0, 10.0, 49.0, 10.0], [0.0, 30.0, 49.0, 30.0]])
     assert edge_support(seg, edges).tolist() == [1.0, 0.0]
+
+
+def _blurred_rectangles(rng, n=12, size=(512, 640), blur_px=0.8, noise=1.0):
+    """Rotated bright rectangles on a dark ground, antialiased (8x supersampled) and blurred
+    like the simulator's optics; returns the image and each rectangle's corners (4, 2)."""
+    up = 8
+    canvas = np.full((size[0] * up, size[1] * up), 40, np.uint8)
+    corners = []
+    for k in range(n):
+        c = np.array([70.0 + (k % 4) * 150.0, 80.0 + (k // 4) * 160.0]) + rng.uniform(-5, 5, 2)
+        a = rng.uniform(0, np.pi)
+        d, e = np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])
+        quad = np.array([c + sx * 40 * d + sy * 22 * e for sx, sy in
+                         ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+        corners.append(quad)
+        # pixel centres at integers: (x + 0.5) * up - 0.5 in the supersampled canvas
+        pts = np.rint(((quad + 0.5) * up - 0.5) * 16).astype(np.int32)
+        cv2.fillPoly(canvas, [pts], 200, lineType=cv2.LINE_8, shift=4)
+    img = cv2.resize(canvas, (size[1], size[0]), interpolation=cv2.INTER_AREA).astype(np.float32)
+    img = cv2.GaussianBlur(img, (0, 0), blur_px) + rng.normal(0, noise, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8), np.array(corners).reshape(-1, 2)
+
+
+def _end_errors(lines, corners):
+    """Distance (px) from each segment end to the nearest true corner, ends within 4 px."""
+    ends = lines.segments_px.reshape(-1, 2)
+    dist = np.linalg.norm(ends[:, None, :] - corners[None, :, :], axis=2).min(axis=1)
+    return dist[dist < 4.0]
+
+
+def test_refined_endpoints_sit_on_the_blurred_corners():
+    # LSD ends a segment where its aligned gradient fades, up to ~2 px inside a blurred
+    # corner depending on direction; the refinement finds the half-level crossing.
+    rng = np.random.default_rng(4)
+    gray, corners = _blurred_rectangles(rng)
+    lsd = detect_lines(gray, config=LineConfig(min_length_px=20, endpoint_refine_px=0.0))
+    refined = detect_lines(gray, config=LineConfig(min_length_px=20, endpoint_refine_px=3.5))
+    e_lsd, e_ref = _end_errors(lsd, corners), _end_errors(refined, corners)
+    assert len(e_ref) >= 0.8 * len(corners)
+    assert np.median(e_ref) < 0.35 < np.median(e_lsd), (np.median(e_ref), np.median(e_lsd))
+    # The ends move along their segments only: the lines' directions are unchanged.
+    assert len(refined) == len(lsd)
+    np.testing.assert_allclose(np.cos(refined.angles_rad() - lsd.angles_rad()), 1.0, atol=1e-6)
+
+
+def test_an_edge_running_off_the_image_keeps_its_end():
+    gray = np.full((200, 300), 40, np.uint8)
+    gray[60:140, :] = 200  # a band through both borders: its edges have no corner inside
+    gray = cv2.GaussianBlur(gray, (0, 0), 0.8)
+    seg = np.array([[10.0, 59.5, 120.0, 59.5]])  # ends on a straight edge that goes on
+    out = refine_endpoints(gray, seg, 3.5)
+    np.testing.assert_array_equal(out, seg)
