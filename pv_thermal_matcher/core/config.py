@@ -184,7 +184,7 @@ class LineConfig:
     # level inside the segment (a blurred corner's gradient falls to half at the corner under
     # any symmetric blur; LSD ends 1.5-3 px short of it), searched up to this far beyond LSD's
     # end (px). 0 (default): LSD's ends. 3.5 halves the endpoints' truth error along their
-    # segment and helps the small surveys, but made utility seed 2 (1000 images) worse
+    # segment and helps the small surveys, but made both 1000-image surveys it ran on worse
     # (README, Limits, session 28).
     endpoint_refine_px: float = 0.0
 
