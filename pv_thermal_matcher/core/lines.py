@@ -113,6 +113,9 @@ def refine_endpoints(gray: np.ndarray, segments_px: np.ndarray, reach_px: float)
     normal = np.stack([-d[:, 1], d[:, 0]], axis=1)
     # s: distance outward from the end (negative: inside the segment)
     s = np.arange(-_INSIDE_PX[1], reach_px + 2.0 + 1e-9, _STEP_PX)
+    inside = (s >= -_INSIDE_PX[1]) & (s <= -_INSIDE_PX[0])
+    walk = (s >= -_START_PX) & (s <= reach_px)
+    rows = np.arange(len(seg))
     out = seg.copy()
     for end, outward in ((0, -d), (1, d)):
         q = seg[:, end, None, :] + s[None, :, None] * outward[:, None, :]  # (N, S, 2)
@@ -123,22 +126,20 @@ def refine_endpoints(gray: np.ndarray, segments_px: np.ndarray, reach_px: float)
         sy = cv2.remap(gy, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
                        borderValue=np.nan)
         g = np.abs(sx * normal[:, None, 0] + sy * normal[:, None, 1])  # (N, S)
-        inside = (s >= -_INSIDE_PX[1]) & (s <= -_INSIDE_PX[0])
         level = np.median(g[:, inside], axis=1)
         # a 3-sample running mean along the line (0.75 px) against the noise
         gs = np.concatenate([g[:, :1], (g[:, :-2] + g[:, 1:-1] + g[:, 2:]) / 3.0, g[:, -1:]],
                             axis=1)
         gi = gs / level[:, None]
-        walk = (s >= -_START_PX) & (s <= reach_px)
         below = ~(gi >= 0.5) & walk[None, :]  # NaN (off the image) counts as below
         k0 = np.argmax(below, axis=1)  # the first sample below half, walking outward
-        rows = np.arange(len(seg))
-        g1, g0 = gi[rows, k0], gi[rows, np.maximum(k0 - 1, 0)]
+        k_above = np.maximum(k0 - 1, 0)
+        g1, g0 = gi[rows, k0], gi[rows, k_above]
         ok = (below.any(axis=1) & (s[k0] > -_START_PX) & np.isfinite(g1) & np.isfinite(level)
               & (level > 0) & (length > 2 * _INSIDE_PX[1]))
         # ok: a crossing within reach, above half where the walk starts, on the image
         with np.errstate(divide='ignore', invalid='ignore'):
-            cross = s[np.maximum(k0 - 1, 0)] + (g0 - 0.5) / (g0 - g1) * _STEP_PX
+            cross = s[k_above] + (g0 - 0.5) / (g0 - g1) * _STEP_PX
         out[ok, end] = seg[ok, end] + cross[ok, None] * outward[ok]
     return out.reshape(-1, 4)
 

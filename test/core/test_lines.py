@@ -2,9 +2,11 @@
 
 import cv2
 import numpy as np
+import pytest
 from synthetic_scenes import panel_grid
 
 from pv_thermal_matcher.core.config import LineConfig
+from pv_thermal_matcher.core.errors import ConfigError
 from pv_thermal_matcher.core.lines import LBD_BYTES, detect_lines, edge_support, refine_endpoints
 
 
@@ -101,3 +103,9 @@ def test_an_edge_running_off_the_image_keeps_its_end():
     seg = np.array([[10.0, 59.5, 120.0, 59.5]])  # ends on a straight edge that goes on
     out = refine_endpoints(gray, seg, 3.5)
     np.testing.assert_array_equal(out, seg)
+
+
+def test_endpoint_refine_reach_out_of_range_is_refused():
+    for bad in (-1.0, 11.0):
+        with pytest.raises(ConfigError, match='endpoint_refine_px'):
+            LineConfig(endpoint_refine_px=bad)
