@@ -70,6 +70,9 @@ _SYMBOL_RE = re.compile(r'Symbol: ([a-zA-Z])(\d+)')
 # A window's LM stops at this relative cost decrease (it runs every image; the next windows
 # adjust its tie points again); the global refinement has its own (global_relative_error_tol).
 _WINDOW_RELATIVE_ERROR_TOL = 1e-4
+# Observations per batch of _dlt_batch (its temporaries are ~250 bytes each: the refinement
+# triangulates millions at once and must not raise the peak memory).
+_DLT_CHUNK_OBSERVATIONS = 1 << 15
 
 
 def _lm_params(max_iterations: int, relative_error_tol: float) -> gtsam.LevenbergMarquardtParams:
@@ -570,18 +573,24 @@ class Smoother:
         return True
 
     def _triangulate(self, track_ids: Iterable[int], up: SmootherUpdate) -> set[int]:
-        """Linear triangulation of tracks without a point; returns the ids that got one."""
+        """Linear triangulation of tracks without a point; returns the ids that got one.
+
+        Every track's first try (all its active views) is solved in one batch
+        (:meth:`_dlt_batch`: the same midpoint equations and gates as :meth:`_dlt`); a track
+        whose worst view fails the gate drops it and is solved again alone."""
         cfg = self.config
         created: set[int] = set()
+        todo: list[tuple[int, list[int]]] = []
         for tid in track_ids:
             t = self._tracks[tid]
-            if t.point is not None:
-                continue
-            ks = [k for k, a in enumerate(t.active) if a]
-            while len(ks) >= 2:
-                point, err, worst = self._dlt(t, ks)
-                if point is None:
-                    break
+            if t.point is None:
+                ks = [k for k, a in enumerate(t.active) if a]
+                if len(ks) >= 2:
+                    todo.append((tid, ks))
+        for (tid, ks), first in zip(todo, self._dlt_batch(todo)):
+            t = self._tracks[tid]
+            point, err, worst = first
+            while point is not None:
                 loose = any(not self._cams[t.cams[k]].aligned for k in ks)
                 gate = cfg.bootstrap_triangulation_error_px if loose \
                     else cfg.max_triangulation_error_px
@@ -592,7 +601,70 @@ class Smoother:
                 if len(ks) <= 2:
                     break
                 ks.remove(worst)  # one wrong observation spoils a track: drop the worst
+                point, err, worst = self._dlt(t, ks)
         return created
+
+    def _dlt_batch(self, todo: list[tuple[int, list[int]]]
+                   ) -> list[tuple[np.ndarray | None, float, int]]:
+        """:meth:`_dlt` of many tracks at once, grouped by their number of views (numpy over
+        each group rather than Python per track: the incremental pass spent 30 % of its
+        smoother time here on the 3758-image survey), in chunks of
+        ``_DLT_CHUNK_OBSERVATIONS``."""
+        out: list[tuple[np.ndarray | None, float, int]] = [(None, math.inf, -1)] * len(todo)
+        if not todo:
+            return out
+        cam_rows: dict[int, int] = {}
+        for tid, ks in todo:
+            cams = self._tracks[tid].cams
+            for k in ks:
+                cam_rows.setdefault(cams[k], len(cam_rows))
+        cams = [self._cams[ci] for ci in cam_rows]
+        rot = np.array([c.pose.rotation().matrix() for c in cams])
+        cen = np.array([c.pose.translation() for c in cams])
+        cal = np.array([[c.intrinsics.fx_px, c.intrinsics.fy_px, c.intrinsics.cx_px,
+                         c.intrinsics.cy_px] for c in cams])
+        by_size: dict[int, list[int]] = {}
+        for i, (_, ks) in enumerate(todo):
+            by_size.setdefault(len(ks), []).append(i)
+        min_cos = math.cos(math.radians(self.config.min_triangulation_angle_deg))
+        chunks = [(n, rows[start:start + max(1, _DLT_CHUNK_OBSERVATIONS // n)])
+                  for n, rows in by_size.items()
+                  for start in range(0, len(rows), max(1, _DLT_CHUNK_OBSERVATIONS // n))]
+        for n, rows in chunks:
+            j = np.empty((len(rows), n), dtype=np.int64)
+            uv = np.empty((len(rows), n, 2))
+            for r, i in enumerate(rows):
+                tid, ks = todo[i]
+                t = self._tracks[tid]
+                j[r] = [cam_rows[t.cams[k]] for k in ks]
+                uv[r] = [t.uv_at(k) for k in ks]
+            c = cal[j]  # (G, n, 4)
+            ray = np.stack([(uv[..., 0] - c[..., 2]) / c[..., 0],
+                            (uv[..., 1] - c[..., 3]) / c[..., 1], np.ones(uv.shape[:2])], -1)
+            d = np.einsum('gnij,gnj->gni', rot[j], ray)
+            d /= np.linalg.norm(d, axis=-1, keepdims=True)
+            m = np.eye(3) - d[..., :, None] * d[..., None, :]  # (I - d d^T) per ray
+            a = m.sum(axis=1)
+            b = np.einsum('gnij,gnj->gi', m, cen[j])
+            cos_min = np.einsum('gni,gmi->gnm', d, d).min(axis=(1, 2))
+            wide = np.minimum(cos_min, 1.0) <= min_cos
+            ok = wide & (np.abs(np.linalg.det(a)) > 1e-12)
+            if not ok.any():
+                continue
+            point = np.linalg.solve(a[ok], b[ok][..., None])[..., 0]
+            sel = np.flatnonzero(ok)
+            jj = j[sel].reshape(-1)
+            px, depth = _project(rot[jj], cen[jj], cal[jj], np.repeat(point, n, axis=0))
+            res = np.linalg.norm(px - uv[sel].reshape(-1, 2), axis=1)
+            res[~(depth > 0)] = np.inf
+            res = res.reshape(-1, n)
+            finite = np.isfinite(res).all(axis=1)
+            worst = np.argmax(res, axis=1)
+            for g, r in enumerate(sel):
+                if finite[g]:
+                    i = rows[r]
+                    out[i] = (point[g].copy(), float(res[g, worst[g]]), todo[i][1][worst[g]])
+        return out
 
     def _dlt(self, t: _Track, ks: list[int]) -> tuple[np.ndarray | None, float, int]:
         """Point (3,), max reprojection error (px) and the worst observation index, or None."""
@@ -1278,29 +1350,42 @@ class Smoother:
         if priors.relative_attitude_sigma_deg > 0 and priors.attitude_bias is None:
             self._add_relative_attitudes(graph, free, free_set, priors.relative_attitude_sigma_deg)
         noise = (self._pixel_noise_wide if wide else self._pixel_noise)[priors.line_directions]
-        fixed: dict[int, gtsam.PinholeCameraCal3_S2] = {}
+        # The hot loop of every window (a million factors per thousand images): names bound
+        # once, each camera's role (free, fixed, left out) looked up once per solve.
+        add, model_of = graph.add, noise.of
+        landmark_noise = self._landmark_noise
+        role: dict[int, gtsam.PinholeCameraCal3_S2 | gtsam.Cal3_S2 | None] = {}
+        for ci in free:
+            role[ci] = self._cams[ci].cal
+        projection = gtsam.GenericProjectionFactorCal3_S2
+        transfer = gtsam.TriangulationFactorCal3_S2
         used: list[tuple[int, int]] = []  # (track id, observation index) per projection
         for tid in tids:
             t = self._tracks[tid]
-            obs = [(k, ci) for k, (ci, a) in enumerate(zip(t.cams, t.active))
-                   if a and (ci in free_set or self._cams[ci].aligned)]
+            obs = []
+            for k, (ci, a) in enumerate(zip(t.cams, t.active)):
+                if not a:
+                    continue
+                r = role.get(ci, False)
+                if r is False:
+                    cam = self._cams[ci]
+                    r = role[ci] = (gtsam.PinholeCameraCal3_S2(cam.pose, cam.cal)
+                                    if cam.aligned else None)
+                if r is not None:
+                    obs.append((k, ci, r))
             if len(obs) < 2:
                 continue
             point = t.point if shift is None else t.point + shift
-            values.insert(L(tid), point)
-            graph.add(gtsam.PriorFactorPoint3(L(tid), point, self._landmark_noise))
-            for k, ci in obs:
-                model = noise.of(t.kind, t.angles[k])
+            lt = L(tid)
+            values.insert(lt, point)
+            add(gtsam.PriorFactorPoint3(lt, point, landmark_noise))
+            uv, kind, angles = t.uv, t.kind, t.angles
+            for k, ci, r in obs:
+                z = np.array((uv[2 * k], uv[2 * k + 1]))
                 if ci in free_set:
-                    graph.add(gtsam.GenericProjectionFactorCal3_S2(
-                        np.array(t.uv_at(k)), model, X(ci), L(tid), self._cams[ci].cal))
+                    add(projection(z, model_of(kind, angles[k]), X(ci), lt, r))
                 else:
-                    cam = fixed.get(ci)
-                    if cam is None:
-                        cam = fixed[ci] = gtsam.PinholeCameraCal3_S2(self._cams[ci].pose,
-                                                                     self._cams[ci].cal)
-                    graph.add(gtsam.TriangulationFactorCal3_S2(cam, np.array(t.uv_at(k)), model,
-                                                               L(tid)))
+                    add(transfer(r, z, model_of(kind, angles[k]), lt))
                 used.append((tid, k))
         return graph, values, used
 

@@ -678,3 +678,62 @@ def test_a_capped_refinement_spreads_each_share_over_the_image_and_tiles_every_t
     # measured: 0.548 px tiled, 0.560 px untiled, 0.546 px with every tie point in the LM
     assert rms < rms_untiled - 0.005, (rms, rms_untiled)
     assert rms - rms_full < 0.3 * (rms_untiled - rms_full), (rms, rms_untiled, rms_full)
+
+
+def test_batched_triangulation_equals_one_track_at_a_time(solved):
+    """_dlt_batch (the first try of every track, in chunks by view count) gives _dlt's point,
+    error and worst view, and its None where the rays are too parallel or behind a camera."""
+    from pv_thermal_matcher.core import smoother as smoother_module
+
+    sm = solved
+    todo = []
+    for tid, t in sm._tracks.items():
+        ks = [k for k, a in enumerate(t.active) if a]
+        for sub in (ks, ks[:2], ks[1:]):  # every view count from 2 up, several per track
+            if len(sub) >= 2:
+                todo.append((tid, list(sub)))
+    # Rays too parallel: a track's view taken twice, once moved by a pixel.
+    twin = next(tid for tid, ks in todo if len(ks) == 2)
+    t = sm._tracks[twin]
+    close = smoother_module._Track(t.kind)
+    u, v = t.uv_at(0)
+    close.add(t.cams[0], (u, v), (u, v))
+    close.add(t.cams[0], (u + 1.0, v), (u + 1.0, v))
+    # Behind the cameras: two rays through the pixels of a point 50 m above them (a pinhole
+    # maps it too, mirrored) meet there.
+    behind = smoother_module._Track(t.kind)
+    above = np.mean([sm._cams[ci].pose.translation() for ci in t.cams[:2]], axis=0)
+    above = above + np.array([0.0, 0.0, 50.0])
+    for ci in t.cams[:2]:
+        cam = sm._cams[ci]
+        x = cam.pose.rotation().matrix().T @ (above - cam.pose.translation())
+        uv = (cam.intrinsics.fx_px * x[0] / x[2] + cam.intrinsics.cx_px,
+              cam.intrinsics.fy_px * x[1] / x[2] + cam.intrinsics.cy_px)
+        behind.add(ci, uv, uv)
+    extra = {-1: close, -2: behind}
+    sm._tracks.update(extra)
+    try:
+        todo += [(-1, [0, 1]), (-2, [0, 1])]
+        old = smoother_module._DLT_CHUNK_OBSERVATIONS
+        smoother_module._DLT_CHUNK_OBSERVATIONS = 64  # several chunks per view count
+        try:
+            batch = sm._dlt_batch(todo)
+        finally:
+            smoother_module._DLT_CHUNK_OBSERVATIONS = old
+        alone = [sm._dlt(sm._tracks[tid], ks) for tid, ks in todo]
+    finally:
+        for tid in extra:
+            del sm._tracks[tid]
+    assert len({len(ks) for _, ks in todo}) >= 4
+    assert batch[-2][0] is None and batch[-1][0] is None
+    solved_count = 0
+    for (p, err, worst), (q, err_q, worst_q) in zip(batch, alone):
+        assert (p is None) == (q is None)
+        if p is None:
+            assert (err, worst) == (math.inf, -1)
+            continue
+        solved_count += 1
+        assert np.abs(p - q).max() < 1e-8
+        assert abs(err - err_q) < 1e-8
+        assert worst == worst_q
+    assert solved_count > 0.9 * len(todo)
