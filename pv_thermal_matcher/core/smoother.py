@@ -631,13 +631,18 @@ class Smoother:
                   for n, rows in by_size.items()
                   for start in range(0, len(rows), max(1, _DLT_CHUNK_OBSERVATIONS // n))]
         for n, rows in chunks:
-            j = np.empty((len(rows), n), dtype=np.int64)
-            uv = np.empty((len(rows), n, 2))
-            for r, i in enumerate(rows):
+            jl: list[int] = []
+            ul: list[float] = []
+            for i in rows:
                 tid, ks = todo[i]
                 t = self._tracks[tid]
-                j[r] = [cam_rows[t.cams[k]] for k in ks]
-                uv[r] = [t.uv_at(k) for k in ks]
+                cams_t, uv_t = t.cams, t.uv
+                jl.extend([cam_rows[cams_t[k]] for k in ks])
+                for k in ks:
+                    ul.append(uv_t[2 * k])
+                    ul.append(uv_t[2 * k + 1])
+            j = np.array(jl, dtype=np.int64).reshape(len(rows), n)
+            uv = np.array(ul, dtype=np.float64).reshape(len(rows), n, 2)
             c = cal[j]  # (G, n, 4)
             ray = np.stack([(uv[..., 0] - c[..., 2]) / c[..., 0],
                             (uv[..., 1] - c[..., 3]) / c[..., 1], np.ones(uv.shape[:2])], -1)
@@ -1277,7 +1282,8 @@ class Smoother:
         overshot it: 333k observations for 200k at 1000 images."""
         length = {tid: sum(self._tracks[tid].active) for tid in tids}
         order = sorted(tids, key=lambda j: (-length[j], j))
-        slots = [self._share_slots(tid, cells) for tid in order]
+        slots = [array('q', self._share_slots(tid, cells).astype(np.int64, copy=False).tobytes())
+                 for tid in order]
         lo = self.config.refine_min_share
         hi = max(lo, budget // max(1, len(self._cams)))
         best = self._select(order, slots, lo, cells)
@@ -1304,19 +1310,23 @@ class Smoother:
         cell = np.clip((uv / size * n).astype(np.int64), 0, n - 1)
         return cams * (n * n) + cell[:, 1] * n + cell[:, 0]
 
-    def _select(self, order: list[int], slots: list[np.ndarray], per_image: int, n: int
+    def _select(self, order: list[int], slots: Sequence[array], per_image: int, n: int
                 ) -> list[int]:
         """Tracks of ``order`` (longest first), each taken while one of its observations' share
         cells (:meth:`_share_slots`) holds fewer than its part of ``per_image`` (an equal part
-        per cell of the n x n grid) from the tracks taken so far; sorted by id."""
+        per cell of the n x n grid) from the tracks taken so far; sorted by id. Plain Python over
+        ``array('q')`` cells: a track has a handful, where numpy's per-call cost was most of
+        the time (this runs once per step of :meth:`_select_within`'s search over every
+        track; 4x faster, the same tracks)."""
         cells = n * n
         quota = max(1, per_image // cells)
-        count = np.zeros(len(self._cams) * cells, dtype=np.int64)
+        count = [0] * (len(self._cams) * cells)
         chosen = []
         for tid, slot in zip(order, slots):
-            if np.any(count[slot] < quota):
+            if any(count[c] < quota for c in slot):
                 chosen.append(tid)
-                count[slot] += 1
+                for c in slot:  # a track has one observation per image: its cells differ
+                    count[c] += 1
         return sorted(chosen)
 
     def _build(self, free: list[int], tids: list[int], *, wide: bool, priors: _Priors
