@@ -615,14 +615,10 @@ class Smoother:
             return out
         cam_rows: dict[int, int] = {}
         for tid, ks in todo:
-            cams = self._tracks[tid].cams
+            track_cams = self._tracks[tid].cams
             for k in ks:
-                cam_rows.setdefault(cams[k], len(cam_rows))
-        cams = [self._cams[ci] for ci in cam_rows]
-        rot = np.array([c.pose.rotation().matrix() for c in cams])
-        cen = np.array([c.pose.translation() for c in cams])
-        cal = np.array([[c.intrinsics.fx_px, c.intrinsics.fy_px, c.intrinsics.cx_px,
-                         c.intrinsics.cy_px] for c in cams])
+                cam_rows.setdefault(track_cams[k], len(cam_rows))
+        rot, cen, cal = self._camera_arrays(cam_rows)
         by_size: dict[int, list[int]] = {}
         for i, (_, ks) in enumerate(todo):
             by_size.setdefault(len(ks), []).append(i)
@@ -705,15 +701,22 @@ class Smoother:
         return point, float(res[worst]), ks[worst]
 
     def _residuals_at(self, t: _Track, ks: list[int], point: np.ndarray) -> np.ndarray:
-        cams = [self._cams[t.cams[k]] for k in ks]
-        rot = np.array([c.pose.rotation().matrix() for c in cams])
-        cen = np.array([c.pose.translation() for c in cams])
-        cal = np.array([[c.intrinsics.fx_px, c.intrinsics.fy_px, c.intrinsics.cx_px,
-                         c.intrinsics.cy_px] for c in cams])
+        rot, cen, cal = self._camera_arrays(t.cams[k] for k in ks)
         uv, depth = _project(rot, cen, cal, np.repeat(point[None], len(ks), 0))
         res = np.linalg.norm(uv - np.array([t.uv_at(k) for k in ks]), axis=1)
         res[~(depth > 0)] = np.inf
         return res
+
+    def _camera_arrays(self, indices: Iterable[int]
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rotations (N, 3, 3), centres (N, 3) and fx, fy, cx, cy (N, 4) of these images at
+        their current poses, for :func:`_project`."""
+        cams = [self._cams[int(ci)] for ci in indices]
+        rot = np.array([c.pose.rotation().matrix() for c in cams]).reshape(-1, 3, 3)
+        cen = np.array([c.pose.translation() for c in cams]).reshape(-1, 3)
+        cal = np.array([[c.intrinsics.fx_px, c.intrinsics.fy_px, c.intrinsics.cx_px,
+                         c.intrinsics.cy_px] for c in cams]).reshape(-1, 4)
+        return rot, cen, cal
 
     def _residual_norms(self, pairs: list[tuple[int, int]]) -> np.ndarray:
         """Reprojection residual norms (N,) in pixels of (track id, observation index) pairs at
@@ -724,11 +727,7 @@ class Smoother:
         used = np.unique(cam_idx)
         lut = np.full(len(self._cams), -1)
         lut[used] = np.arange(len(used))
-        rot = np.array([self._cams[c].pose.rotation().matrix() for c in used])
-        cen = np.array([self._cams[c].pose.translation() for c in used])
-        cal = np.array([[self._cams[c].intrinsics.fx_px, self._cams[c].intrinsics.fy_px,
-                         self._cams[c].intrinsics.cx_px, self._cams[c].intrinsics.cy_px]
-                        for c in used])
+        rot, cen, cal = self._camera_arrays(used)
         j = lut[cam_idx]
         pts = np.array([self._tracks[tid].point for tid, _ in pairs])
         meas = np.array([self._tracks[tid].uv_at(k) for tid, k in pairs])
