@@ -293,8 +293,6 @@ matcher_node:
     densify.detach_step_min_m: 0.5
     # densify.detach_after_pass_rounds (int; see PipelineConfig)
     densify.detach_after_pass_rounds: 3
-    # densify.rematch_after_cut (bool; see PipelineConfig)
-    densify.rematch_after_cut: true
     # densify.detach_rounds_without_pass (int; see PipelineConfig)
     densify.detach_rounds_without_pass: 3
     # densify.split_pairs (bool; see PipelineConfig)

@@ -277,9 +277,6 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
     if ds is not None and ds.detached_after_runs:
         notes.append(f'cut loose for good: {ds.detached_after_runs} runs of images off the GNSS '
                      f'against their neighbours ({ds.detached_after_images} images)')
-    if ds is not None and ds.rematch_predicted:
-        notes.append(f'matched again after the cut: {ds.rematch_linked_pairs} pairs of '
-                     f'{ds.rematch_predicted} unaligned images linked')
     if ds is not None and ds.split_tracks:
         notes.append(f'split: {ds.split_tracks} tracks of {ds.split_pairs} image pairs tied '
                      f'against the GNSS (> {ds.split_limit_m:.2f} m)')

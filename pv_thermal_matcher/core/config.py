@@ -794,10 +794,6 @@ class DensifyConfig:
     # ties with the next strip, 0.4-1.5 m off). A single image so cut keeps no tie point and
     # is not aligned.
     detach_after_pass_rounds: int = 3
-    # ... and then the images left unaligned (a single image cut for good, one the pass
-    # could not tie) are predicted from that block and their pairs matched once more, as
-    # the pass's own (match_unaligned, without its cut), before the last refinement.
-    rematch_after_cut: bool = True
     # The same cut where no pass runs (the live node keeps no images to read again): rounds of
     # the detector after the first refinement (then refined without the increments), then the
     # last refinement with them; 0: off (the one refinement, with the increments). 1000-image
@@ -903,8 +899,7 @@ class DensifyConfig:
         check_bool(self, 'enabled')
         check_range(self, 'block_gnss_deviation_max_m', 0.0, 1000.0, low_open=True)
         check_choice(self, 'block_gnss_deviation_axes', ('horizontal', '3d'))
-        check_bool(self, 'detach_runs', 'match_unaligned', 'split_pairs', 'unaligned_when_gated',
-                   'rematch_after_cut')
+        check_bool(self, 'detach_runs', 'match_unaligned', 'split_pairs', 'unaligned_when_gated')
         check_range(self, 'unaligned_points_per_megapixel', 0.0, 1e6)
         check_range(self, 'detach_window_images', 1, 10**6)
         check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)
