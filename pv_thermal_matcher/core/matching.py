@@ -238,46 +238,21 @@ def coarse_shift(small_a: np.ndarray, small_b: np.ndarray, h_ab: np.ndarray, rad
     d2 = ((dx - r) ** 2 + (dy - r) ** 2) / max(1e-6, (sigma_px * scale) ** 2)
     score = res - PRIOR_WEIGHT * d2
     iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
-    # The prior chooses the correlation's hill (between repetition peaks), not the shift on
-    # it: the shift is that hill's own peak, climbed to from the choice, with a parabolic
-    # sub-pixel step per axis there (a parabola through three cells of a slope, where the
-    # prior had moved the choice, put shifts hundreds of px off: no ties, for 7 % of a
-    # second pass's pairs).
-    py, px = _climb(res, int(iy), int(ix))
     sub = np.zeros(2)
-    for k, (i, n) in enumerate(((px, res.shape[1]), (py, res.shape[0]))):
+    # Parabolic sub-pixel peak on the correlation itself.
+    for k, (i, n) in enumerate(((ix, res.shape[1]), (iy, res.shape[0]))):
         if 0 < i < n - 1:
-            v = _vertex(*((res[py, i - 1], res[py, i], res[py, i + 1]) if k == 0
-                          else (res[i - 1, px], res[i, px], res[i + 1, px])))
-            if v is not None:
-                sub[k] = v
-    shift_small = np.array([px - r + sub[0], py - r + sub[1]])
+            lo, mid, hi = ((res[iy, i - 1], res[iy, i], res[iy, i + 1]) if k == 0
+                           else (res[i - 1, ix], res[i, ix], res[i + 1, ix]))
+            den = lo - 2 * mid + hi
+            if den < 0:
+                sub[k] = 0.5 * (lo - hi) / den
+    shift_small = np.array([ix - r + sub[0], iy - r + sub[1]])
     # Runner-up outside the gate around the peak: a repetition shift that scores almost as
     # well makes the alignment ambiguous.
     far = (dx - ix) ** 2 + (dy - iy) ** 2 > (excl_px * scale) ** 2
     margin = float(score[iy, ix] - score[far].max()) if far.any() else float('inf')
-    return shift_small / scale, float(res[py, px]), margin
-
-
-def _climb(surface: np.ndarray, iy: int, ix: int) -> tuple[int, int]:
-    """The local maximum of ``surface`` reached uphill from cell (iy, ix), 8-connected."""
-    h, w = surface.shape
-    while True:
-        y0, x0 = max(0, iy - 1), max(0, ix - 1)
-        win = surface[y0:min(h, iy + 2), x0:min(w, ix + 2)]
-        jy, jx = np.unravel_index(int(np.argmax(win)), win.shape)
-        if not win[jy, jx] > surface[iy, ix]:
-            return iy, ix
-        iy, ix = y0 + int(jy), x0 + int(jx)
-
-
-def _vertex(lo: float, mid: float, hi: float) -> float | None:
-    """The vertex (cells from the middle, within +-0.5) of the parabola through three
-    samples whose middle one is the highest; None when it is not, or the three are flat."""
-    den = lo - 2.0 * mid + hi
-    if mid < lo or mid < hi or not den < 0.0:
-        return None
-    return 0.5 * (lo - hi) / den
+    return shift_small / scale, float(res[iy, ix]), margin
 
 
 def search_radius_px(sigma_px: float, config: MatchConfig) -> float:

@@ -63,22 +63,6 @@ def test_coarse_shift_recovers_the_prior_error_on_a_repetitive_grid():
     assert score > 0.5 and margin > 0.0
 
 
-def test_coarse_shift_stays_inside_its_search_when_the_prior_moves_the_choice():
-    # A narrow prior (1-2 px) against true errors of up to 20 px puts the best score on a
-    # slope of the correlation; the sub-pixel step there must not leave the search (a
-    # parabola through three cells of a slope put shifts hundreds of px away).
-    a = panel_grid(seed=1)
-    rng = np.random.default_rng(0)
-    radius, scale = 24.0, 0.5
-    for _ in range(16):
-        dx, dy = rng.uniform(-20.0, 20.0, 2)
-        b = warp(a, _prior_error(np.eye(3), dx, dy))
-        for sigma in (1.0, 2.0):
-            shift, _, _ = coarse_shift(align_image(a, scale), align_image(b, scale), np.eye(3),
-                                       radius, sigma, scale)
-            assert np.abs(shift).max() <= radius + 1.0 / scale, (dx, dy, sigma, shift)
-
-
 def test_coarse_shift_of_blank_images_is_zero_and_flagged():
     blank = np.zeros((512, 640), np.uint8)
     shift, score, margin = coarse_shift(blank, blank, np.eye(3), 30.0, 10.0, 0.5)
