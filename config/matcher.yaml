@@ -172,7 +172,7 @@ matcher_node:
     # a point's sigma (a line endpoint's if its direction is unknown)
     smoother.pixel_sigma_px: 1.0
     # a line endpoint's sigma along its segment
-    smoother.line_along_sigma_px: 1.0
+    smoother.line_along_sigma_px: 3.0
     # a line endpoint's sigma across its segment
     smoother.line_across_sigma_px: 0.25
     # where: 'last' (refinement), 'all' (solves), 'none'

@@ -544,8 +544,14 @@ class SmootherConfig:
     pixel_sigma_px: float = 1.0  # a point's sigma (a line endpoint's if its direction is unknown)
     # A line endpoint's error lies along its segment (where LSD ends it), barely across it (the
     # edge's position): the simulator's truth transfers a pair's endpoints with 0.54 px RMS
-    # along, 0.13 px across, its SIFT points with 0.37/0.45 px in u/v (session 27).
-    line_along_sigma_px: float = 1.0  # a line endpoint's sigma along its segment
+    # along, 0.13 px across, its SIFT points with 0.37/0.45 px in u/v (session 27). Along it
+    # the error also depends on the view: endpoint pairs across strips are off along their
+    # segment by 0.29 px on average (within a strip 0.00; dense 1000), a bias the block took
+    # as a tilt about the strips' axis (0.04-0.08 deg, growing across the strips). At 3 px the
+    # end counts a ninth as much: rotation median 0.074 -> 0.055 deg on dense 1000, 0.053 ->
+    # 0.046 on utility seed 2, the small surveys' positions as before (10 px: 0.050, 0.045,
+    # but the small surveys' cameras 8 % worse; session 31).
+    line_along_sigma_px: float = 3.0  # a line endpoint's sigma along its segment
     line_across_sigma_px: float = 0.25  # a line endpoint's sigma across its segment
     # Where those two weigh: 'last' (the last refinement, as the GNSS and attitude states; the
     # windows and the refinements the cuts and the pass judge weigh alike), 'all', 'none'.
