@@ -291,6 +291,8 @@ matcher_node:
     densify.detach_deviation_min_m: 0.6
     # a break: consecutive deviations differ by this at least
     densify.detach_step_min_m: 0.5
+    # densify.detach_deviation_factor (float; see PipelineConfig)
+    densify.detach_deviation_factor: 3.0
     # densify.detach_after_pass_rounds (int; see PipelineConfig)
     densify.detach_after_pass_rounds: 3
     # densify.detach_rounds_without_pass (int; see PipelineConfig)

@@ -277,6 +277,11 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
     if ds is not None and ds.detached_after_runs:
         notes.append(f'cut loose for good: {ds.detached_after_runs} runs of images off the GNSS '
                      f'against their neighbours ({ds.detached_after_images} images)')
+    dcfg = run.pipeline.config.densify
+    if ds is not None and ds.detach_limit_m > dcfg.detach_deviation_min_m:
+        notes.append(f'run detector\'s limit raised to {ds.detach_limit_m:.2f} m '
+                     f'({dcfg.detach_deviation_factor:g} x the block\'s median deviation from '
+                     f'the GNSS)')
     if ds is not None and ds.split_tracks:
         notes.append(f'split: {ds.split_tracks} tracks of {ds.split_pairs} image pairs tied '
                      f'against the GNSS (> {ds.split_limit_m:.2f} m)')

@@ -790,6 +790,12 @@ class DensifyConfig:
     detach_window_images: int = 30  # running median, images each way (flight order)
     detach_deviation_min_m: float = 0.6  # a module is ~1 m; GNSS increments are decimetres
     detach_step_min_m: float = 0.5  # a break: consecutive deviations differ by this at least
+    # ... both limits (and the half-way one) raised where the block itself is noisier against
+    # the GNSS: to this many times the median deviation over all images, when that is larger.
+    # At 120 m (utility, 40 images, every pair right) the median was 0.30 m and single images
+    # 0.6-0.8 m off were cut and left unaligned (7 cuts, 35/40 aligned); on the 1000-image
+    # surveys at 40 m the median is far below 0.2 m and nothing changes. 0: off.
+    detach_deviation_factor: float = 3.0
     # ... and again after the pass and its refinement: a run the pass matched to the block a
     # module off again (or one dragged off by a wrong pair it linked) is cut loose the same way
     # and stays so, in rounds each followed by a refinement until a round cuts nothing new (at
@@ -910,6 +916,7 @@ class DensifyConfig:
         check_range(self, 'detach_window_images', 1, 10**6)
         check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'detach_step_min_m', 0.0, 1000.0, low_open=True)
+        check_range(self, 'detach_deviation_factor', 0.0, 100.0)
         check_range(self, 'detach_after_pass_rounds', 0, 100)
         check_range(self, 'detach_rounds_without_pass', 0, 100)
         check_range(self, 'split_pair_min_m', 0.0, 1000.0, low_open=True)

@@ -79,6 +79,7 @@ class DensifyStats:
     detached_after_runs: int = 0  # runs cut loose after the pass (detach_after_pass_rounds)
     detached_after_images: int = 0
     detached_after_rounds: int = 0  # rounds of it that cut something
+    detach_limit_m: float = 0.0  # the deviation that started a run (the last time it looked)
     split_pairs: int = 0  # image pairs tied against the GNSS, their tracks split (split_pairs)
     split_tracks: int = 0
     split_dropped: int = 0  # observations left alone by those splits (dropped)
@@ -171,21 +172,16 @@ def detached_runs(smoother: Smoother, config: DensifyConfig) -> list[dict[int, C
     """The runs of aligned images the block puts off the GNSS against their neighbours
     (``DensifyConfig.detach_*``): per run, image stamp -> its new pose (the run moved by its
     median deviation back onto the GNSS)."""
-    cams, offset = _block_offsets(smoother)
+    cams, dev, scale = _run_deviations(smoother, config)
     if len(cams) < 3:
         return []
-    offset = offset[:, :2]
-    w = config.detach_window_images
-    median = np.array([np.median(offset[max(0, i - w):i + w + 1], axis=0)
-                       for i in range(len(cams))])
-    dev = offset - median
     size = np.linalg.norm(dev, axis=1)
-    seed = size >= config.detach_deviation_min_m
+    seed = size >= scale * config.detach_deviation_min_m
     # A break between two consecutive images: their deviations differ by
     # ``detach_step_min_m`` (the GNSS increment of a second is good to a decimetre or two; a
     # drag of the block by the run is smooth, a module is a step).
-    step = np.linalg.norm(np.diff(dev, axis=0), axis=1) >= config.detach_step_min_m
-    half = size >= 0.5 * config.detach_deviation_min_m
+    step = np.linalg.norm(np.diff(dev, axis=0), axis=1) >= scale * config.detach_step_min_m
+    half = size >= 0.5 * scale * config.detach_deviation_min_m
     runs: list[dict[int, CameraPose]] = []
     i = floor = 0
     while i < len(cams):
@@ -208,7 +204,7 @@ def detached_runs(smoother: Smoother, config: DensifyConfig) -> list[dict[int, C
             and bool(seed[lo:hi + 1].all())
         bounded = before and after or at_edge
         i = floor = hi + 1
-        if not bounded or hi - lo + 1 > 2 * w:
+        if not bounded or hi - lo + 1 > 2 * config.detach_window_images:
             continue
         # The run moves as one body by its median deviation (its own ties hold it together;
         # poses predicted image by image from the priors lost that: 1000-image utility
@@ -223,6 +219,30 @@ def detached_runs(smoother: Smoother, config: DensifyConfig) -> list[dict[int, C
             else bias @ smoother.prior(cams[k].stamp_ns).pose.enu_from_optical)
             for k in range(lo, hi + 1)})
     return runs
+
+
+def _run_deviations(smoother: Smoother, config: DensifyConfig
+                    ) -> tuple[list, np.ndarray, float]:
+    """The aligned cameras in flight order, each one's block-minus-GNSS offset (east/north)
+    less its running median over ``detach_window_images`` each way, and the factor the run
+    detector's limits are raised by (``detach_deviation_factor`` times the median deviation
+    over the limit, at least 1)."""
+    cams, offset = _block_offsets(smoother)
+    if len(cams) < 3:
+        return cams, np.zeros((len(cams), 2)), 1.0
+    offset = offset[:, :2]
+    w = config.detach_window_images
+    median = np.array([np.median(offset[max(0, i - w):i + w + 1], axis=0)
+                       for i in range(len(cams))])
+    dev = offset - median
+    noise_m = float(np.median(np.linalg.norm(dev, axis=1)))
+    return cams, dev, max(1.0, config.detach_deviation_factor * noise_m
+                          / config.detach_deviation_min_m)
+
+
+def detach_limit_m(smoother: Smoother, config: DensifyConfig) -> float:
+    """The deviation from which the run detector starts a run on this block (m)."""
+    return _run_deviations(smoother, config)[2] * config.detach_deviation_min_m
 
 
 def disagreeing_pairs(smoother: Smoother, config: DensifyConfig
@@ -454,6 +474,8 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     if rounds is not None:
         rounds.done += 1
     runs = detached_runs(smoother, config) if config.detach_runs and first_round else []
+    if config.detach_runs and first_round:
+        stats.detach_limit_m = detach_limit_m(smoother, config)
     moved = {stamp: pose for run in runs for stamp, pose in run.items()}
     lost = unaligned_predictions(smoother, config) \
         if config.match_unaligned and first_round else {}
@@ -583,6 +605,7 @@ def detach_after_pass(smoother: Smoother, config: DensifyConfig, stats: DensifyS
     survey: images 699-705 found in every round, two refinements that changed nothing)."""
     cut = set() if cut is None else cut
     runs = [run for run in detached_runs(smoother, config) if not set(run) <= cut]
+    stats.detach_limit_m = detach_limit_m(smoother, config)
     moved = {stamp: pose for run in runs for stamp, pose in run.items()}
     if moved:
         cut.update(moved)

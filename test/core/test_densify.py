@@ -22,6 +22,7 @@ from pv_thermal_matcher.core.densify import (
     closest_in_time,
     densify,
     detach_after_pass,
+    detach_limit_m,
     detached_runs,
     deviation_after_cut,
     disagreeing_pairs,
@@ -255,6 +256,23 @@ def test_a_run_aligned_one_module_off_is_found_cut_loose_and_put_back_on_the_gns
     after = _relative_errors_m(sm, survey, run, (7, 13))
     assert np.median(after) < 0.3 and np.median(after) < 0.5 * np.median(before), (before, after)
     assert all(c.aligned for c in sm.camera_estimates())
+
+
+def test_the_run_detector_rises_above_a_block_as_noisy_against_the_gnss_as_a_module():
+    # Every tie right, but fixes with 0.3 m white noise (a block at 120 m was as noisy against
+    # its GNSS at the detector: median 0.30 m): the fixed 0.6 m cuts right images loose.
+    survey = make_survey(strips=2, per_strip=25, turn_images=0, outlier_fraction=0.0, seed=5,
+                         gnss_noise_m=0.3)
+    sm = _shifted_run_block(survey, 0.0)
+    fixed = DensifyConfig(detach_deviation_factor=0.0)
+    assert detach_limit_m(sm, fixed) == pytest.approx(fixed.detach_deviation_min_m)
+    assert len(detached_runs(sm, fixed)) >= 3
+    assert detach_limit_m(sm, DensifyConfig()) > 2 * fixed.detach_deviation_min_m
+    assert detached_runs(sm, DensifyConfig()) == []
+    # A block as quiet as the GNSS (0.05 m) keeps the limit where a module is found.
+    quiet = _shifted_run_block(make_survey(strips=2, per_strip=25, turn_images=0,
+                                           outlier_fraction=0.0, seed=5), 0.0)
+    assert detach_limit_m(quiet, DensifyConfig()) == pytest.approx(fixed.detach_deviation_min_m)
 
 
 def test_the_gate_judges_the_block_as_the_cut_of_its_runs_leaves_it(shifted_run_survey):
