@@ -550,7 +550,9 @@ class SmootherConfig:
     # as a tilt about the strips' axis (0.04-0.08 deg, growing across the strips). At 3 px the
     # end counts a ninth as much: rotation median 0.074 -> 0.055 deg on dense 1000, 0.053 ->
     # 0.046 on utility seed 2, the small surveys' positions as before (10 px: 0.050, 0.045,
-    # but the small surveys' cameras 8 % worse; session 31).
+    # but the small surveys' cameras 8 % worse; session 31). That view-dependent part was
+    # LSD's coordinate offset (lines.py: 0.125 px in u and v, doubled between opposite
+    # headings), corrected since session 32; 3 px was not measured again against 1 px after it.
     line_along_sigma_px: float = 3.0  # a line endpoint's sigma along its segment
     line_across_sigma_px: float = 0.25  # a line endpoint's sigma across its segment
     # Where those two weigh: 'last' (the last refinement, as the GNSS and attitude states; the

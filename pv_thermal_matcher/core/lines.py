@@ -45,13 +45,22 @@ class LineFeatures:
 
 
 _LSD = None
+_LSD_SCALE = 0.8  # LSD's own default: it detects on the image resampled by this factor
+# ... and divides its coordinates by the factor without the half pixel of the pixel-centre
+# convention ((x + 0.5) / scale - 0.5), so its segments sit 0.5 (1 / scale - 1) = 0.125 px
+# left of and above the camera model's (measured: edges at known sub-pixel positions over all
+# phases, -0.124 .. -0.130 px in x and y, angle-independent; 0.000 with scale 1). Between
+# images flown in opposite directions that was 0.25 px: the endpoint pairs across strips of
+# the 1000-image surveys erred -0.25 / -0.26 px in the later image's u and v, within 0.01 px
+# of zero between images flown the same way.
+_LSD_OFFSET_PX = 0.5 * (1.0 / _LSD_SCALE - 1.0)
 _LBD = None
 
 
 def _detectors():
     global _LSD, _LBD
     if _LSD is None:
-        _LSD = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD)
+        _LSD = cv2.createLineSegmentDetector(cv2.LSD_REFINE_STD, _LSD_SCALE)
         _LBD = cv2.line_descriptor.BinaryDescriptor_createBinaryDescriptor()
     return _LSD, _LBD
 
@@ -156,7 +165,7 @@ def detect_lines(gray: np.ndarray, mask: np.ndarray | None = None,
     found = lsd.detect(gray)[0]
     if found is None:
         return LineFeatures.empty()
-    seg = found.reshape(-1, 4).astype(np.float64)
+    seg = found.reshape(-1, 4).astype(np.float64) + _LSD_OFFSET_PX
     length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
     seg = seg[length >= config.min_length_px]
     if mask is not None and len(seg):

@@ -31,6 +31,13 @@ class PointFeatures:
 
 _SIFT: dict[tuple, cv2.SIFT] = {}
 _OCTAVE_LAYERS = 3  # OpenCV's default; its contrast test is response * layers >= threshold
+# OpenCV's SIFT builds its first octave by doubling the image (resize, pixel centres mapped
+# centre to centre: x2 = 2 x + 0.5) and halves the keypoints' coordinates back without the
+# half pixel, so every keypoint sits 0.25 px right of and below the pixel-centre convention of
+# the camera model (measured: blobs at known sub-pixel centres, +0.249 / +0.250 px, std 0.02).
+# Within one image that is a shift, but between two images flown in opposite directions it is
+# half a pixel, and against the lines of the same image (LSD: lines.py) 0.375 px.
+_SIFT_OFFSET_PX = 0.25
 
 
 def _sift(max_points: int, contrast_threshold: float, edge_threshold: float) -> cv2.SIFT:
@@ -97,7 +104,7 @@ def detect_points(gray: np.ndarray, mask: np.ndarray | None = None,
     keypoints, desc = _detect(crop, sub_mask, config, wanted)
     if desc is None or len(keypoints) == 0:
         return PointFeatures.empty()
-    uv = np.array([k.pt for k in keypoints], dtype=np.float64)
+    uv = np.array([k.pt for k in keypoints], dtype=np.float64) - _SIFT_OFFSET_PX
     if config.max_size_px > 0:
         size = np.array([k.size for k in keypoints]) / s
         small = size <= config.max_size_px

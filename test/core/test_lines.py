@@ -109,3 +109,29 @@ def test_endpoint_refine_reach_out_of_range_is_refused():
     for bad in (-1.0, 11.0):
         with pytest.raises(ConfigError, match='endpoint_refine_px'):
             LineConfig(endpoint_refine_px=bad)
+
+
+def _step_edge(position_px: float, vertical: bool, size: int = 120) -> np.ndarray:
+    """A blurred step edge at ``position_px`` (pixel centres at integers), area-averaged."""
+    sub = (np.arange(8) + 0.5) / 8 - 0.5
+    x = np.arange(size, dtype=np.float64)
+    profile = np.mean([(x + o) > position_px for o in sub], axis=0)
+    img = np.tile(40 + 160 * profile, (size, 1))
+    img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 1.0)
+    img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    return img if vertical else np.ascontiguousarray(img.T)
+
+
+def test_segments_sit_where_the_camera_model_puts_pixel_centres():
+    # LSD detects on the image resampled by 0.8 and scales back without the half pixel: its
+    # segments sat 0.125 px left of and above the edge, 0.25 px between opposite headings.
+    for vertical in (True, False):
+        errors = []
+        for position in 55.0 + np.arange(0.0, 5.0, 0.1):  # four periods of the 0.8 resampling
+            seg = detect_lines(_step_edge(position, vertical)).segments_px
+            assert len(seg) >= 1
+            best = seg[np.argmax(np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1]))]
+            across = (best[0] + best[2]) / 2 if vertical else (best[1] + best[3]) / 2
+            errors.append(across - position)
+        assert abs(np.mean(errors)) < 0.02, (vertical, np.mean(errors))
+        assert np.max(np.abs(errors)) < 0.25

@@ -2,6 +2,7 @@
 
 import cv2
 import numpy as np
+import pytest
 from synthetic_scenes import textured
 
 from pv_thermal_matcher.core.config import PointConfig
@@ -96,3 +97,36 @@ def test_weaker_keypoints_are_texture_not_noise():
     assert len(a) > 150 and len(b) > 150
     d = np.linalg.norm((a.uv_px + [-6, 5])[:, None, :] - b.uv_px[None], axis=2).min(axis=1)
     assert (d < 0.5).mean() > 0.7
+
+
+def _blobs(rng, n_side=4, size=160):
+    """Gaussian blobs (area-averaged over each pixel) at known sub-pixel centres, pixel centres
+    at integers."""
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float64)
+    img, centres = np.full((size, size), 60.0), []
+    step = size // n_side
+    for i in range(n_side):
+        for j in range(n_side):
+            c = np.array([step * (j + 0.5), step * (i + 0.5)]) + rng.uniform(-0.5, 0.5, 2)
+            s = rng.uniform(2.0, 3.5)
+            sub = (np.arange(4) + 0.5) / 4 - 0.5
+            img += 150 * sum(np.exp(-((xx + ox - c[0]) ** 2 + (yy + oy - c[1]) ** 2)
+                                    / (2 * s * s)) for oy in sub for ox in sub) / 16
+            centres.append(c)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8), np.array(centres)
+
+
+@pytest.mark.parametrize('scale', [1.0, 0.5])
+def test_keypoints_sit_where_the_camera_model_puts_pixel_centres(scale):
+    # OpenCV's SIFT returns its keypoints 0.25 px right of and below the blob (its doubled
+    # first octave); between images flown in opposite directions that is half a pixel.
+    rng, errors = np.random.default_rng(0), []
+    for _ in range(10):
+        gray, centres = _blobs(rng)
+        uv = detect_points(gray, config=PointConfig(scale=scale)).uv_px
+        d = np.linalg.norm(uv[None, :, :] - centres[:, None, :], axis=2)
+        near = d.min(axis=1) < 1.5
+        errors.append(uv[d.argmin(axis=1)[near]] - centres[near])
+    errors = np.concatenate(errors)
+    assert len(errors) > 100
+    assert np.abs(errors.mean(axis=0)).max() < 0.05, errors.mean(axis=0)
