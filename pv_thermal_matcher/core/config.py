@@ -552,7 +552,8 @@ class SmootherConfig:
     # 0.046 on utility seed 2, the small surveys' positions as before (10 px: 0.050, 0.045,
     # but the small surveys' cameras 8 % worse; session 31). That view-dependent part was
     # LSD's coordinate offset (lines.py: 0.125 px in u and v, doubled between opposite
-    # headings), corrected since session 32; 3 px was not measured again against 1 px after it.
+    # headings), corrected since session 32; after it 1 px again gave the 11 small surveys
+    # 0.61 deg of rotation summed against 0.53 at 3 px (session 32), so 3 px stays.
     line_along_sigma_px: float = 3.0  # a line endpoint's sigma along its segment
     line_across_sigma_px: float = 0.25  # a line endpoint's sigma across its segment
     # Where those two weigh: 'last' (the last refinement, as the GNSS and attitude states; the

@@ -172,16 +172,23 @@ def detached_runs(smoother: Smoother, config: DensifyConfig) -> list[dict[int, C
     """The runs of aligned images the block puts off the GNSS against their neighbours
     (``DensifyConfig.detach_*``): per run, image stamp -> its new pose (the run moved by its
     median deviation back onto the GNSS)."""
+    return _detached_runs(smoother, config)[0]
+
+
+def _detached_runs(smoother: Smoother, config: DensifyConfig
+                   ) -> tuple[list[dict[int, CameraPose]], float]:
+    """:func:`detached_runs` and the seed's limit it used (m, :func:`detach_limit_m`)."""
     cams, dev, scale = _run_deviations(smoother, config)
+    limit_m = scale * config.detach_deviation_min_m
     if len(cams) < 3:
-        return []
+        return [], limit_m
     size = np.linalg.norm(dev, axis=1)
-    seed = size >= scale * config.detach_deviation_min_m
+    seed = size >= limit_m
     # A break between two consecutive images: their deviations differ by
     # ``detach_step_min_m`` (the GNSS increment of a second is good to a decimetre or two; a
     # drag of the block by the run is smooth, a module is a step).
     step = np.linalg.norm(np.diff(dev, axis=0), axis=1) >= scale * config.detach_step_min_m
-    half = size >= 0.5 * scale * config.detach_deviation_min_m
+    half = size >= 0.5 * limit_m
     runs: list[dict[int, CameraPose]] = []
     i = floor = 0
     while i < len(cams):
@@ -218,7 +225,7 @@ def detached_runs(smoother: Smoother, config: DensifyConfig) -> list[dict[int, C
             cams[k].pose.position_enu_m + shift, cams[k].pose.enu_from_optical if bias is None
             else bias @ smoother.prior(cams[k].stamp_ns).pose.enu_from_optical)
             for k in range(lo, hi + 1)})
-    return runs
+    return runs, limit_m
 
 
 def _run_deviations(smoother: Smoother, config: DensifyConfig
@@ -473,9 +480,9 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     first_round = rounds is None or rounds.done == 0
     if rounds is not None:
         rounds.done += 1
-    runs = detached_runs(smoother, config) if config.detach_runs and first_round else []
+    runs: list[dict[int, CameraPose]] = []
     if config.detach_runs and first_round:
-        stats.detach_limit_m = detach_limit_m(smoother, config)
+        runs, stats.detach_limit_m = _detached_runs(smoother, config)
     moved = {stamp: pose for run in runs for stamp, pose in run.items()}
     lost = unaligned_predictions(smoother, config) \
         if config.match_unaligned and first_round else {}
@@ -604,8 +611,8 @@ def detach_after_pass(smoother: Smoother, config: DensifyConfig, stats: DensifyS
     already, which its own GNSS priors may hold off the block's offset again (dense 1000-image
     survey: images 699-705 found in every round, two refinements that changed nothing)."""
     cut = set() if cut is None else cut
-    runs = [run for run in detached_runs(smoother, config) if not set(run) <= cut]
-    stats.detach_limit_m = detach_limit_m(smoother, config)
+    found, stats.detach_limit_m = _detached_runs(smoother, config)
+    runs = [run for run in found if not set(run) <= cut]
     moved = {stamp: pose for run in runs for stamp, pose in run.items()}
     if moved:
         cut.update(moved)
