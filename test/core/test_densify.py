@@ -579,6 +579,7 @@ def test_a_pair_is_predicted_from_the_block_difference_of_the_pairs_matched_arou
 @pytest.mark.parametrize(('field', 'value'), [('detach_window_images', 0),
                                               ('detach_deviation_min_m', 0.0),
                                               ('detach_step_min_m', -1.0),
+                                              ('detach_deviation_factor', -1.0),
                                               ('detach_runs', 'yes'), ('match_unaligned', 1),
                                               ('detach_after_pass_rounds', -1),
                                               ('detach_rounds_without_pass', 101),
