@@ -293,6 +293,12 @@ matcher_node:
     densify.detach_step_min_m: 0.5
     # densify.detach_deviation_factor (float; see PipelineConfig)
     densify.detach_deviation_factor: 3.0
+    # densify.free_end_window_images (int; see PipelineConfig)
+    densify.free_end_window_images: 10
+    # densify.free_end_step_min_deg (float; see PipelineConfig)
+    densify.free_end_step_min_deg: 0.5
+    # densify.free_end_noise_factor (float; see PipelineConfig)
+    densify.free_end_noise_factor: 3.0
     # densify.detach_after_pass_rounds (int; see PipelineConfig)
     densify.detach_after_pass_rounds: 3
     # densify.detach_rounds_without_pass (int; see PipelineConfig)

@@ -799,6 +799,23 @@ class DensifyConfig:
     # 0.6-0.8 m off were cut and left unaligned (7 cuts, 35/40 aligned); on the 1000-image
     # surveys at 40 m the median is far below 0.2 m and nothing changes. 0: off.
     detach_deviation_factor: float = 3.0
+    # A strip's free end: the first pass ties adjacent strips only where they meet (the
+    # window), so the first strip's start and the last strip's end keep no tie with another
+    # strip, and their roll rides on the along-track ties and the attitude priors alone. On
+    # utility seed 2 (1000 images) the last strip's last 108 images stood 0.6-0.8 deg about
+    # north off the truth before the pass (the rest of that strip -0.2), a step at the last
+    # image tied across; the pass predicted their pairs 13-31 px off and matched every one a
+    # module (29 px) off, and the refinement moved the strip 0.94 m. Where the median
+    # attitude bias (estimate against prior, about east and north) of the first
+    # ``free_end_window_images`` untied images steps from that of the last as many tied ones
+    # by ``free_end_step_min_deg`` or more, and by ``free_end_noise_factor`` times the noise
+    # of such a difference (from the bias's image-to-image scatter: the priors' white noise,
+    # 0.3 deg in the simulator, giving 0.5 deg), the pass predicts the free end with the
+    # slow part of its bias replaced by the tied side's (its own image-to-image detail kept).
+    # 0: off.
+    free_end_window_images: int = 10
+    free_end_step_min_deg: float = 0.5
+    free_end_noise_factor: float = 3.0
     # ... and again after the pass and its refinement: a run the pass matched to the block a
     # module off again (or one dragged off by a wrong pair it linked) is cut loose the same way
     # and stays so, in rounds each followed by a refinement until a round cuts nothing new (at
@@ -920,6 +937,9 @@ class DensifyConfig:
         check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'detach_step_min_m', 0.0, 1000.0, low_open=True)
         check_range(self, 'detach_deviation_factor', 0.0, 100.0)
+        check_range(self, 'free_end_window_images', 1, 10000)
+        check_range(self, 'free_end_step_min_deg', 0.0, 180.0)
+        check_range(self, 'free_end_noise_factor', 0.0, 100.0)
         check_range(self, 'detach_after_pass_rounds', 0, 100)
         check_range(self, 'detach_rounds_without_pass', 0, 100)
         check_range(self, 'split_pair_min_m', 0.0, 1000.0, low_open=True)

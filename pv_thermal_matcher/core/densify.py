@@ -26,7 +26,9 @@ inside one module. This pass:
    keeps it until its last partner has been read, and matches each pair with the refined poses
    through the front end's own pair matcher and criteria (``Frontend.match_stored``), the
    later image moved by the block difference of the pairs matched around it when
-   ``track_images`` is on (off by default);
+   ``track_images`` is on (off by default); a strip's free end (no tie with another strip)
+   whose attitude bias steps off its tied side's is predicted with the tied side's bias
+   (:func:`free_end_poses`, ``free_end_*``);
 3. drops a pair with fewer than ``min_ties`` ties, and one whose two sides the block puts
    apart by a different amount than around it (``consensus_images``,
    ``consensus_tolerance_m``, and over ``consensus_wide_images``: the block's error between
@@ -52,6 +54,8 @@ in rounds each followed by a refinement until one cuts nothing.
 from __future__ import annotations
 
 import bisect
+import itertools
+import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -80,6 +84,8 @@ class DensifyStats:
     detached_after_images: int = 0
     detached_after_rounds: int = 0  # rounds of it that cut something
     detach_limit_m: float = 0.0  # the deviation that started a run (the last time it looked)
+    free_end_runs: int = 0  # strip ends predicted with their tied side's attitude bias
+    free_end_images: int = 0
     split_pairs: int = 0  # image pairs tied against the GNSS, their tracks split (split_pairs)
     split_tracks: int = 0
     split_dropped: int = 0  # observations left alone by those splits (dropped)
@@ -326,6 +332,91 @@ def _attitude_bias(smoother: Smoother, cams: Sequence) -> np.ndarray:
     return cv2.Rodrigues(np.median(np.array(vecs), axis=0))[0] if vecs else np.eye(3)
 
 
+def _bias_deg(smoother: Smoother, cam) -> np.ndarray:
+    """A camera estimate's attitude bias: the rotation vector (deg, ENU) of its attitude times
+    its prior's transposed."""
+    rot = cam.pose.enu_from_optical @ smoother.prior(cam.stamp_ns).pose.enu_from_optical.T
+    return np.degrees(cv2.Rodrigues(rot)[0].ravel())
+
+
+def _strips(smoother: Smoother, turns: Mapping[int, bool]) -> list[list]:
+    """The aligned camera estimates in flight order, cut into strips at the strip-end turn
+    images (``turns``; the turn images themselves belong to none)."""
+    strips: list[list] = [[]]
+    for cam in sorted(smoother.camera_estimates(), key=lambda c: c.stamp_ns):
+        if turns.get(cam.stamp_ns, False):
+            if strips[-1]:
+                strips.append([])
+        elif cam.aligned:
+            strips[-1].append(cam)
+    return [s for s in strips if s]
+
+
+def _median_step_noise_deg(strips: list[list], biases: Mapping[int, np.ndarray],
+                           k: int) -> float:
+    """The noise (one sigma, deg) of the difference of two medians of ``k`` attitude biases
+    about east and north: from the image-to-image scatter within the strips (robust: the
+    median absolute difference of consecutive images, as a sigma of one image)."""
+    steps = [biases[b.stamp_ns][:2] - biases[a.stamp_ns][:2]
+             for strip in strips for a, b in itertools.pairwise(strip)]
+    if not steps:
+        return 0.0
+    one = 1.4826 * float(np.median(np.abs(np.array(steps)))) / math.sqrt(2.0)
+    # A median of k is ~1.25 / sqrt(k) of one image; two of them differ by sqrt(2) of that,
+    # and on the two axes together (a norm) by sqrt(2) more.
+    return 2.0 * 1.25 * one / math.sqrt(k)
+
+
+def free_end_poses(smoother: Smoother, config: DensifyConfig,
+                   turns: Mapping[int, bool]) -> list[dict[int, CameraPose]]:
+    """The strips' free ends whose attitude the pass should not trust
+    (``DensifyConfig.free_end_*``), per end: image stamp -> the pose to predict it from.
+
+    A free end: the images of a strip before its first or after its last image tied to
+    another strip (a shared track; strips cut at the turn images of ``turns``). Where the
+    median attitude bias (:func:`_bias_deg`, about east and north) of its
+    ``free_end_window_images`` images next to the tied side differs from that of as many tied
+    side images by ``free_end_step_min_deg`` or more and by ``free_end_noise_factor`` times
+    the noise of that difference (an attitude sensor's bias drifts over minutes, it does not
+    step in seconds), each image of the end keeps its position and has the slow part of its
+    bias (the running median over the window each way) replaced by the tied side's median."""
+    k, step_min = config.free_end_window_images, config.free_end_step_min_deg
+    if step_min <= 0.0:
+        return []
+    strips = _strips(smoother, turns)
+    strip_of = {c.stamp_ns: i for i, strip in enumerate(strips) for c in strip}
+    tied = set()
+    for a, b in smoother.tied_pairs():
+        if a in strip_of and b in strip_of and strip_of[a] != strip_of[b]:
+            tied.update((a, b))
+    biases = {c.stamp_ns: _bias_deg(smoother, c) for strip in strips for c in strip}
+    limit = max(step_min, config.free_end_noise_factor * _median_step_noise_deg(strips, biases, k))
+    out = []
+    for strip in strips:
+        at = [j for j, c in enumerate(strip) if c.stamp_ns in tied]
+        if not at:
+            continue
+        # (free end, tied side next to it), both from the junction outward.
+        ends = ((strip[at[-1] + 1:], strip[at[-1]::-1][:k]),
+                (strip[:at[0]][::-1], strip[at[0]:at[0] + k]))
+        for free, side in ends:
+            if len(free) < k or len(side) < k:
+                continue
+            bias = np.array([biases[c.stamp_ns] for c in free])
+            ref = np.median([biases[c.stamp_ns] for c in side], axis=0)
+            if float(np.linalg.norm((np.median(bias[:k], axis=0) - ref)[:2])) < limit:
+                continue
+            poses = {}
+            for j, cam in enumerate(free):
+                fix = ref - np.median(bias[max(0, j - k):j + k + 1], axis=0)
+                fix[2] = 0.0  # about east and north only (the roll a free end rides on)
+                poses[cam.stamp_ns] = CameraPose(
+                    cam.pose.position_enu_m,
+                    cv2.Rodrigues(np.radians(fix))[0] @ cam.pose.enu_from_optical)
+            out.append(poses)
+    return out
+
+
 def unaligned_predictions(smoother: Smoother, config: DensifyConfig) -> dict[int, CameraPose]:
     """The images the first pass left unaligned (no pair matched, or every tie rejected),
     each with a pose from its priors and the aligned images nearest in flight order (its GNSS
@@ -507,6 +598,11 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
             return stats
         stats.skipped += f'; only the pairs of the {len(lost)} unaligned images tried'
     poses = {c.stamp_ns: c.pose for c in smoother.camera_estimates() if c.aligned}
+    if first_round:
+        ends = free_end_poses(smoother, config, turns)
+        stats.free_end_runs = len(ends)
+        stats.free_end_images = sum(len(end) for end in ends)
+        poses.update({s: p for end in ends for s, p in end.items()})
     poses.update(moved)  # a detached image left with no track of its own is matched too
     fh = frontend.config.matching.feature_height_m
     surfaces = _surfaces(smoother, poses, fh, ground_height_m, config.ground_cell_m)

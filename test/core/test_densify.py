@@ -11,6 +11,7 @@ import itertools
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -26,6 +27,7 @@ from pv_thermal_matcher.core.densify import (
     detached_runs,
     deviation_after_cut,
     disagreeing_pairs,
+    free_end_poses,
     pass_frontend_config,
     split_disagreeing,
     unaligned_predictions,
@@ -506,6 +508,56 @@ def test_an_unaligned_image_is_predicted_from_its_priors_and_the_block_around_it
     assert rot['predicted'] < rot['prior'], rot
 
 
+def _free_end_block(survey, per_strip: int, free: set[int], turn_deg: float) -> Smoother:
+    """Synthetic tie points from known geometry, refined; the images ``free`` keep no tie with
+    the other strip (as beyond the first pass's window), then are turned ``turn_deg`` about
+    north against the block (their poses set so: the roll such a free end rode off)."""
+    strip0 = {im.stamp_ns for im in survey.images[:per_strip]}
+    seen0 = {o.track_id for im in survey.images for o in im.observations if o.stamp_ns in strip0}
+    sm = Smoother(SmootherConfig(pixel_sigma_px=0.5, refine_relative_attitude_sigma_deg=1.5))
+    for im in survey.images:
+        sm.add_image(im.stamp_ns, im.prior, survey.intrinsics,
+                     [o for o in im.observations
+                      if not (o.stamp_ns in free and o.track_id in seen0)])
+    sm.refine(gnss_increments=False)
+    if turn_deg:
+        turn = cv2.Rodrigues(np.array([0.0, np.radians(turn_deg), 0.0]))[0]
+        sm.detach({e.stamp_ns: CameraPose(e.pose.position_enu_m, turn @ e.pose.enu_from_optical)
+                   for e in sm.camera_estimates() if e.stamp_ns in free})
+    return sm
+
+
+def test_a_free_strip_end_stepped_in_attitude_is_predicted_from_its_tied_side():
+    # Utility seed 2: the last strip's last 108 images, tied to no other strip, stood
+    # 0.6-0.8 deg about north off before the pass (the rest of the strip -0.2), and the pass
+    # matched all their pairs a module off. Here strip 1's last 13 images are such an end,
+    # turned -1 deg; image 24 is the turn between the strips. The attitude priors' white noise
+    # is the simulator's 0.3 deg (the step must stand out of the bias's own scatter).
+    per = 25
+    survey = make_survey(strips=2, per_strip=per, turn_images=0, outlier_fraction=0.0,
+                         attitude_sigma_deg=0.3, seed=5)
+    free = {im.stamp_ns for im in survey.images[2 * per - 13:]}
+    turns = {survey.images[per - 1].stamp_ns: True}
+    config = DensifyConfig()
+    # Every image tied across (the strips overlap by 70 %): no free end.
+    assert free_end_poses(_free_end_block(survey, per, set(), 0.0), config, turns) == []
+    sm = _free_end_block(survey, per, free, -1.0)
+    est = {e.stamp_ns: e.pose for e in sm.camera_estimates()}
+    truth = {im.stamp_ns: im.truth for im in survey.images}
+    ends = free_end_poses(sm, config, turns)
+    assert [set(end) for end in ends] == [free]
+    before, after = (np.array([rotation_angle_deg(p.enu_from_optical,
+                                                  truth[s].enu_from_optical)
+                               for s, p in poses.items()]) for poses in (
+        {s: est[s] for s in ends[0]}, ends[0]))
+    assert np.median(after) < 0.5 < 1.0 < np.median(before), (before.round(2), after.round(2))
+    assert (after < before).mean() > 0.9, (before.round(2), after.round(2))
+    for stamp, pose in ends[0].items():
+        np.testing.assert_array_equal(pose.position_enu_m, est[stamp].position_enu_m)
+    off = dataclasses.replace(config, free_end_step_min_deg=0.0)
+    assert free_end_poses(sm, off, turns) == []
+
+
 def _pair(a: int, b: int, diff) -> _Matched:
     empty = np.zeros((0, 2))
     return _Matched(a, b, empty, empty, [], empty[:, 0], empty[:, 0],
@@ -580,6 +632,9 @@ def test_a_pair_is_predicted_from_the_block_difference_of_the_pairs_matched_arou
                                               ('detach_deviation_min_m', 0.0),
                                               ('detach_step_min_m', -1.0),
                                               ('detach_deviation_factor', -1.0),
+                                              ('free_end_window_images', 0),
+                                              ('free_end_step_min_deg', -0.1),
+                                              ('free_end_noise_factor', -1.0),
                                               ('detach_runs', 'yes'), ('match_unaligned', 1),
                                               ('detach_after_pass_rounds', -1),
                                               ('detach_rounds_without_pass', 101),
