@@ -296,7 +296,7 @@ matcher_node:
     # densify.free_end_window_images (int; see PipelineConfig)
     densify.free_end_window_images: 10
     # densify.free_end_step_min_deg (float; see PipelineConfig)
-    densify.free_end_step_min_deg: 0.0
+    densify.free_end_step_min_deg: 0.5
     # densify.free_end_noise_factor (float; see PipelineConfig)
     densify.free_end_noise_factor: 3.0
     # densify.detach_after_pass_rounds (int; see PipelineConfig)

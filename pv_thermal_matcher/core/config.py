@@ -812,13 +812,13 @@ class DensifyConfig:
     # of such a difference (from the bias's image-to-image scatter: the priors' white noise,
     # 0.3 deg in the simulator, giving 0.5 deg), the pass predicts the free end with the
     # slow part of its bias replaced by the tied side's (its own image-to-image detail kept).
-    # 0: off, the default: the tied side is not always the better reference. The 3758-image
-    # survey's last strip's free end (124 images) stood 0.36 deg off the truth and 1.06 after
-    # (its tied side was the odd one, as utility seed 2's first strip's was: 0.07 -> 0.59 deg
-    # relative to the strip beside it); the attitude priors (0.3 deg bias over 120 s in the
-    # simulator) are too loose to tell which side drifted. 0.5 measured (README, Limits).
+    # 0: off. The tied side is not always the better reference: the 3758-image survey's last
+    # strip's free end (124 images) stood 0.36 deg off the truth and 1.06 after (its tied side
+    # was the odd one, as utility seed 2's first strip's was: 0.07 -> 0.59 deg relative to the
+    # strip beside it), yet both still matched right (3758: cameras the same to the mm, 3747
+    # instead of 3746 aligned); utility seed 0, dense 1000 and the small surveys unchanged.
     free_end_window_images: int = 10
-    free_end_step_min_deg: float = 0.0
+    free_end_step_min_deg: float = 0.5
     free_end_noise_factor: float = 3.0
     # ... and again after the pass and its refinement: a run the pass matched to the block a
     # module off again (or one dragged off by a wrong pair it linked) is cut loose the same way

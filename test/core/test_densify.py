@@ -532,15 +532,13 @@ def test_a_free_strip_end_stepped_in_attitude_is_predicted_from_its_tied_side():
     # 0.6-0.8 deg about north off before the pass (the rest of the strip -0.2), and the pass
     # matched all their pairs a module off. Here strip 1's last 13 images are such an end,
     # turned -1 deg; image 24 is the turn between the strips. The attitude priors' white noise
-    # is the simulator's 0.3 deg (the step must stand out of the bias's own scatter). The rule
-    # is off by default (DensifyConfig), measured at 0.5 deg.
+    # is the simulator's 0.3 deg (the step must stand out of the bias's own scatter).
     per = 25
     survey = make_survey(strips=2, per_strip=per, turn_images=0, outlier_fraction=0.0,
                          attitude_sigma_deg=0.3, seed=5)
     free = {im.stamp_ns for im in survey.images[2 * per - 13:]}
     turns = {survey.images[per - 1].stamp_ns: True}
-    config = DensifyConfig(free_end_step_min_deg=0.5)
-    assert free_end_poses(_free_end_block(survey, per, free, -1.0), DensifyConfig(), turns) == []
+    config = DensifyConfig()
     # Every image tied across (the strips overlap by 70 %): no free end.
     assert free_end_poses(_free_end_block(survey, per, set(), 0.0), config, turns) == []
     sm = _free_end_block(survey, per, free, -1.0)
