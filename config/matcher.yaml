@@ -299,6 +299,8 @@ matcher_node:
     densify.free_end_step_min_deg: 0.5
     # densify.free_end_noise_factor (float; see PipelineConfig)
     densify.free_end_noise_factor: 3.0
+    # densify.free_end_agreement (bool; see PipelineConfig)
+    densify.free_end_agreement: true
     # densify.detach_after_pass_rounds (int; see PipelineConfig)
     densify.detach_after_pass_rounds: 3
     # densify.detach_rounds_without_pass (int; see PipelineConfig)

@@ -278,8 +278,12 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
         notes.append(f'cut loose for good: {ds.detached_after_runs} runs of images off the GNSS '
                      f'against their neighbours ({ds.detached_after_images} images)')
     if ds is not None and ds.free_end_runs:
-        notes.append(f'predicted with their tied side\'s attitude bias: {ds.free_end_runs} free '
-                     f'strip ends ({ds.free_end_images} images)')
+        note = (f'predicted with their tied side\'s attitude bias: {ds.free_end_runs} free '
+                f'strip ends ({ds.free_end_images} images)')
+        if ds.free_end_pairs:
+            note += (f', {ds.rejected_free_end} of their {ds.free_end_pairs} matched pairs '
+                     f'dropped (the block\'s own poses matched them elsewhere)')
+        notes.append(note)
     dcfg = run.pipeline.config.densify
     if ds is not None and ds.detach_limit_m > dcfg.detach_deviation_min_m:
         notes.append(f'run detector\'s limit raised to {ds.detach_limit_m:.2f} m '

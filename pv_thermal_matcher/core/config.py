@@ -820,6 +820,14 @@ class DensifyConfig:
     free_end_window_images: int = 10
     free_end_step_min_deg: float = 0.5
     free_end_noise_factor: float = 3.0
+    # Which side of such a step drifted the rule cannot tell (above), so each pair with an
+    # image of a re-predicted free end is matched a second time, from the block's own poses,
+    # and linked only when the two matches put the pair's two images in the same place (their
+    # block differences within ``consensus_tolerance_m``; a module is ~1 m): a prediction the
+    # search absorbs gives the same ties either way, a step it cannot absorb gives one of them
+    # a module off, and the pair is dropped (``rejected_free_end``) rather than linked on a
+    # guess. False: the free end's prediction alone.
+    free_end_agreement: bool = True
     # ... and again after the pass and its refinement: a run the pass matched to the block a
     # module off again (or one dragged off by a wrong pair it linked) is cut loose the same way
     # and stays so, in rounds each followed by a refinement until a round cuts nothing new (at
@@ -935,7 +943,8 @@ class DensifyConfig:
         check_bool(self, 'enabled')
         check_range(self, 'block_gnss_deviation_max_m', 0.0, 1000.0, low_open=True)
         check_choice(self, 'block_gnss_deviation_axes', ('horizontal', '3d'))
-        check_bool(self, 'detach_runs', 'match_unaligned', 'split_pairs', 'unaligned_when_gated')
+        check_bool(self, 'detach_runs', 'match_unaligned', 'split_pairs', 'unaligned_when_gated',
+                   'free_end_agreement')
         check_range(self, 'unaligned_points_per_megapixel', 0.0, 1e6)
         check_range(self, 'detach_window_images', 1, 10**6)
         check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)

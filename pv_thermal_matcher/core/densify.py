@@ -86,6 +86,8 @@ class DensifyStats:
     detach_limit_m: float = 0.0  # the deviation that started a run (the last time it looked)
     free_end_runs: int = 0  # strip ends predicted with their tied side's attitude bias
     free_end_images: int = 0
+    free_end_pairs: int = 0  # pairs of a free end matched from both predictions
+    rejected_free_end: int = 0  # ... whose two matches disagree (free_end_agreement): dropped
     split_pairs: int = 0  # image pairs tied against the GNSS, their tracks split (split_pairs)
     split_tracks: int = 0
     split_dropped: int = 0  # observations left alone by those splits (dropped)
@@ -322,21 +324,19 @@ def _block_offsets(smoother: Smoother) -> tuple[list, np.ndarray]:
     return cams, offset
 
 
-def _attitude_bias(smoother: Smoother, cams: Sequence) -> np.ndarray:
-    """The block's rotation of the attitude priors over these aligned camera estimates: the
-    component-wise median of their rotation vectors (block times prior transposed); the bias
-    is slow, the median drops each image's own noise."""
-    vecs = [cv2.Rodrigues(c.pose.enu_from_optical
-                          @ smoother.prior(c.stamp_ns).pose.enu_from_optical.T)[0].ravel()
-            for c in cams]
-    return cv2.Rodrigues(np.median(np.array(vecs), axis=0))[0] if vecs else np.eye(3)
-
-
-def _bias_deg(smoother: Smoother, cam) -> np.ndarray:
-    """A camera estimate's attitude bias: the rotation vector (deg, ENU) of its attitude times
+def _bias_rad(smoother: Smoother, cam) -> np.ndarray:
+    """A camera estimate's attitude bias: the rotation vector (rad, ENU) of its attitude times
     its prior's transposed."""
     rot = cam.pose.enu_from_optical @ smoother.prior(cam.stamp_ns).pose.enu_from_optical.T
-    return np.degrees(cv2.Rodrigues(rot)[0].ravel())
+    return cv2.Rodrigues(rot)[0].ravel()
+
+
+def _attitude_bias(smoother: Smoother, cams: Sequence) -> np.ndarray:
+    """The block's rotation of the attitude priors over these aligned camera estimates: the
+    component-wise median of their biases (:func:`_bias_rad`); the bias is slow, the median
+    drops each image's own noise."""
+    vecs = [_bias_rad(smoother, c) for c in cams]
+    return cv2.Rodrigues(np.median(np.array(vecs), axis=0))[0] if vecs else np.eye(3)
 
 
 def _strips(smoother: Smoother, turns: Mapping[int, bool]) -> list[list]:
@@ -374,7 +374,7 @@ def free_end_poses(smoother: Smoother, config: DensifyConfig,
 
     A free end: the images of a strip before its first or after its last image tied to
     another strip (a shared track; strips cut at the turn images of ``turns``). Where the
-    median attitude bias (:func:`_bias_deg`, about east and north) of its
+    median attitude bias (:func:`_bias_rad`, about east and north) of its
     ``free_end_window_images`` images next to the tied side differs from that of as many tied
     side images by ``free_end_step_min_deg`` or more and by ``free_end_noise_factor`` times
     the noise of that difference (an attitude sensor's bias drifts over minutes, it does not
@@ -386,10 +386,11 @@ def free_end_poses(smoother: Smoother, config: DensifyConfig,
     strips = _strips(smoother, turns)
     strip_of = {c.stamp_ns: i for i, strip in enumerate(strips) for c in strip}
     tied = set()
-    for a, b in smoother.tied_pairs():
-        if a in strip_of and b in strip_of and strip_of[a] != strip_of[b]:
-            tied.update((a, b))
-    biases = {c.stamp_ns: _bias_deg(smoother, c) for strip in strips for c in strip}
+    for stamps in smoother.track_stamps():
+        inside = [s for s in stamps if s in strip_of]
+        if len({strip_of[s] for s in inside}) > 1:
+            tied.update(inside)
+    biases = {c.stamp_ns: np.degrees(_bias_rad(smoother, c)) for strip in strips for c in strip}
     limit = max(step_min, config.free_end_noise_factor * _median_step_noise_deg(strips, biases, k))
     out = []
     for strip in strips:
@@ -598,12 +599,15 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
             return stats
         stats.skipped += f'; only the pairs of the {len(lost)} unaligned images tried'
     poses = {c.stamp_ns: c.pose for c in smoother.camera_estimates() if c.aligned}
-    if first_round:
-        ends = free_end_poses(smoother, config, turns)
-        stats.free_end_runs = len(ends)
-        stats.free_end_images = sum(len(end) for end in ends)
-        poses.update({s: p for end in ends for s, p in end.items()})
+    block_poses = {**poses, **moved}  # the block's own (a free end's second prediction)
+    ends = free_end_poses(smoother, config, turns) if first_round else []
+    stats.free_end_runs = len(ends)
+    stats.free_end_images = sum(len(end) for end in ends)
+    poses.update({s: p for end in ends for s, p in end.items()})
     poses.update(moved)  # a detached image left with no track of its own is matched too
+    # The free ends' pairs are matched from both predictions (free_end_agreement).
+    twice = {s for end in ends for s in end} - moved.keys() if config.free_end_agreement \
+        else set()
     fh = frontend.config.matching.feature_height_m
     surfaces = _surfaces(smoother, poses, fh, ground_height_m, config.ground_cell_m)
     pairs = plan_pairs(smoother, poses, surfaces, config, overlap_min, rounds)
@@ -651,8 +655,16 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
             if old is None:
                 continue
             try:
+                shift = tracked.shift_m(a, stamp)
                 m = _match(smoother, frontend, old, new_poor if poor_pair else new, poses,
-                           surfaces, config, shift_b_m=tracked.shift_m(a, stamp))
+                           surfaces, config, shift_b_m=shift)
+                if m is not None and (a in twice or stamp in twice):
+                    stats.free_end_pairs += 1
+                    other = _match(smoother, frontend, old, new_poor if poor_pair else new,
+                                   block_poses, surfaces, config, shift_b_m=shift)
+                    if not _same_place(m, other, config.consensus_tolerance_m):
+                        stats.rejected_free_end += 1
+                        m = None
             except Exception:  # a degenerate pair is a counted skip
                 stats.errors += 1
                 continue
@@ -797,6 +809,15 @@ def _match(smoother: Smoother, frontend: Frontend, old, new, poses: Mapping[int,
     diff, count = smoother.pair_difference_m(old.stamp_ns, new.stamp_ns, ties.uv_a, ties.uv_b)
     return _Matched(old.stamp_ns, new.stamp_ns, ties.uv_a, ties.uv_b, list(ties.kinds),
                     ties.angles_a_rad, ties.angles_b_rad, diff if count >= 3 else None, ground)
+
+
+def _same_place(m: _Matched, other: _Matched | None, tolerance_m: float) -> bool:
+    """Do two matches of one pair (from two predictions) put its two images in the same
+    place: both with a block difference, within ``tolerance_m`` of each other?"""
+    if other is None or m.difference_m is None or other.difference_m is None:
+        return False
+    gap = np.asarray(m.difference_m) - np.asarray(other.difference_m)
+    return float(np.linalg.norm(gap)) <= tolerance_m
 
 
 def _unconfirmed_turns(matched: list[_Matched], lost_turns: set[int],

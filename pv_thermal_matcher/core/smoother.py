@@ -47,7 +47,7 @@ import math
 import re
 import time
 from array import array
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -1047,15 +1047,19 @@ class Smoother:
                 self._cams[old.cams[k]].tracks.remove(tid)
             counts.dropped += len(ks)
 
+    def track_stamps(self) -> Iterator[list[int]]:
+        """Per triangulated track: the stamps of the aligned images that see it through active
+        observations, in order."""
+        for t in self._tracks.values():
+            if t.point is not None:
+                yield sorted({self._cams[c].stamp_ns for c in t.active_cams()
+                              if self._cams[c].aligned})
+
     def tied_pairs(self) -> set[tuple[int, int]]:
         """Every pair of aligned images that shares a triangulated track through active
         observations: (stamp_a, stamp_b), a earlier."""
         out: set[tuple[int, int]] = set()
-        for t in self._tracks.values():
-            if t.point is None:
-                continue
-            stamps = sorted({self._cams[c].stamp_ns for c in t.active_cams()
-                             if self._cams[c].aligned})
+        for stamps in self.track_stamps():
             out.update(itertools.combinations(stamps, 2))
         return out
 

@@ -19,6 +19,7 @@ from pv_thermal_matcher.core.config import DensifyConfig, FrontendConfig, Smooth
 from pv_thermal_matcher.core.densify import (
     DensifyStats,
     _Matched,
+    _same_place,
     _unconfirmed_turns,
     closest_in_time,
     densify,
@@ -558,6 +559,49 @@ def test_a_free_strip_end_stepped_in_attitude_is_predicted_from_its_tied_side():
     assert free_end_poses(sm, off, turns) == []
 
 
+def test_a_free_end_pair_is_linked_only_where_both_predictions_agree(frames, survey):
+    # The rule cannot tell which side of a step drifted, so a free end's pairs are matched from
+    # its tied side's bias and from the block's own pose, and linked only where both put the
+    # two images in the same place. Here (3 x 9 images, a 4-image window) the first strip's
+    # start and the last strip's end are free ends; the rule is made to re-predict both, and
+    # the first is turned 1.5 deg about north in the block (as utility seed 2's end rode off;
+    # a module at this height): its pairs disagree and are dropped, the untouched end's agree.
+    pipe, _ = _run(frames, False)
+    sm = pipe.smoother
+    turns = {s: st.strip_end_turn for s, st in pipe._stats.items()}
+    config = DensifyConfig(free_end_window_images=3, free_end_step_min_deg=1e-3,
+                           free_end_noise_factor=0.0)
+    ends = free_end_poses(sm, config, turns)
+    assert [{survey.truth.strips[s] for s in end} for end in ends] == [{0}, {2}]
+    turn = cv2.Rodrigues(np.array([0.0, np.radians(1.5), 0.0]))[0]
+    sm.detach({e.stamp_ns: CameraPose(e.pose.position_enu_m, turn @ e.pose.enu_from_optical)
+               for e in sm.camera_estimates() if e.stamp_ns in ends[0]})
+    fc = pipe.config.frontend
+    stats = densify(sm, Frontend(pass_frontend_config(fc, config)), iter(frames), config,
+                    turns=turns, overlap_min=fc.criteria.footprint_overlap_min,
+                    ground_height_m=pipe._ground_height_m or 0.0)
+    assert stats.free_end_runs == 2 and stats.errors == 0
+    assert 0 < stats.rejected_free_end < stats.free_end_pairs, stats
+    assert stats.linked_pairs > 0
+    sm.refine(gnss_increments=False)
+    metrics = tie_point_metrics(survey.truth, tie_rows(sm.tie_points()))
+    assert metrics['pair_precision_across_strips'] >= 0.995, metrics
+
+
+def test_two_matches_of_a_pair_agree_when_they_put_its_images_in_the_same_place():
+    def matched(difference_m):
+        empty = np.zeros((0, 2))
+        return _Matched(1, 2, empty, empty, [], np.zeros(0), np.zeros(0),
+                        None if difference_m is None else np.array(difference_m), 0.0)
+
+    tolerance = DensifyConfig().consensus_tolerance_m
+    right, near = matched([0.1, 0.0, 0.0]), matched([0.3, 0.1, 0.0])
+    assert _same_place(right, near, tolerance) and _same_place(near, right, tolerance)
+    assert not _same_place(right, matched([1.12, 0.0, 0.0]), tolerance)  # a module apart
+    assert not _same_place(right, None, tolerance)  # the other prediction matched nothing
+    assert not _same_place(right, matched(None), tolerance)  # too few ties to place it
+
+
 def _pair(a: int, b: int, diff) -> _Matched:
     empty = np.zeros((0, 2))
     return _Matched(a, b, empty, empty, [], empty[:, 0], empty[:, 0],
@@ -635,6 +679,7 @@ def test_a_pair_is_predicted_from_the_block_difference_of_the_pairs_matched_arou
                                               ('free_end_window_images', 0),
                                               ('free_end_step_min_deg', -0.1),
                                               ('free_end_noise_factor', -1.0),
+                                              ('free_end_agreement', 'yes'),
                                               ('detach_runs', 'yes'), ('match_unaligned', 1),
                                               ('detach_after_pass_rounds', -1),
                                               ('detach_rounds_without_pass', 101),
