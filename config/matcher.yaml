@@ -300,9 +300,11 @@ matcher_node:
     # densify.free_end_noise_factor (float; see PipelineConfig)
     densify.free_end_noise_factor: 3.0
     # densify.free_end_agreement (bool; see PipelineConfig)
-    densify.free_end_agreement: true
+    densify.free_end_agreement: false
     # densify.detach_after_pass_rounds (int; see PipelineConfig)
     densify.detach_after_pass_rounds: 3
+    # densify.rematch_after_cut (bool; see PipelineConfig)
+    densify.rematch_after_cut: true
     # densify.detach_rounds_without_pass (int; see PipelineConfig)
     densify.detach_rounds_without_pass: 3
     # densify.split_pairs (bool; see PipelineConfig)

@@ -284,6 +284,9 @@ def process_bag(bag: Path, out: Path, *, params: dict[str, Any] | None = None,
             note += (f', {ds.rejected_free_end} of their {ds.free_end_pairs} matched pairs '
                      f'dropped (the block\'s own poses matched them elsewhere)')
         notes.append(note)
+    if ds is not None and ds.rematch_predicted:
+        notes.append(f'matched again after the cut: {ds.rematch_linked_pairs} pairs of '
+                     f'{ds.rematch_predicted} unaligned images linked')
     dcfg = run.pipeline.config.densify
     if ds is not None and ds.detach_limit_m > dcfg.detach_deviation_min_m:
         notes.append(f'run detector\'s limit raised to {ds.detach_limit_m:.2f} m '

@@ -826,8 +826,12 @@ class DensifyConfig:
     # block differences within ``consensus_tolerance_m``; a module is ~1 m): a prediction the
     # search absorbs gives the same ties either way, a step it cannot absorb gives one of them
     # a module off, and the pair is dropped (``rejected_free_end``) rather than linked on a
-    # guess. False: the free end's prediction alone.
-    free_end_agreement: bool = True
+    # guess. False: the free end's prediction alone. Off: measured, it drops right pairs
+    # where the tied side was right, and the end then drifts without them (utility seed 0:
+    # 42 of its free end's 177 pairs dropped, images 940-950 0.7 m off, cameras 0.016 ->
+    # 0.091 m in X, rotation 0.032 -> 0.052 deg; seed 2: 240 of 356 dropped, Z 0.031 ->
+    # 0.039 m; the 3758-image survey the same).
+    free_end_agreement: bool = False
     # ... and again after the pass and its refinement: a run the pass matched to the block a
     # module off again (or one dragged off by a wrong pair it linked) is cut loose the same way
     # and stays so, in rounds each followed by a refinement until a round cuts nothing new (at
@@ -838,6 +842,14 @@ class DensifyConfig:
     # ties with the next strip, 0.4-1.5 m off). A single image so cut keeps no tie point and
     # is not aligned.
     detach_after_pass_rounds: int = 3
+    # ... and then the images left unaligned (a single image cut for good, one the pass
+    # could not tie) are predicted from that block and their pairs matched once more, as
+    # the pass's own (match_unaligned, without its cut), before the last refinement. Dense
+    # 1000: 993 -> 998 aligned (15 pairs of 7 images linked), cameras 0.077/0.042/0.047 ->
+    # 0.028/0.038/0.028 m, rotation 0.076 -> 0.049 deg; utility seed 2 and the 11 small
+    # surveys the same (nothing of theirs to link). Session 30 measured it only together with
+    # a fix of the coarse alignment, which moved the pass itself, and reverted both.
+    rematch_after_cut: bool = True
     # The same cut where no pass runs (the live node keeps no images to read again): rounds of
     # the detector after the first refinement (then refined without the increments), then the
     # last refinement with them; 0: off (the one refinement, with the increments). 1000-image
@@ -944,7 +956,7 @@ class DensifyConfig:
         check_range(self, 'block_gnss_deviation_max_m', 0.0, 1000.0, low_open=True)
         check_choice(self, 'block_gnss_deviation_axes', ('horizontal', '3d'))
         check_bool(self, 'detach_runs', 'match_unaligned', 'split_pairs', 'unaligned_when_gated',
-                   'free_end_agreement')
+                   'free_end_agreement', 'rematch_after_cut')
         check_range(self, 'unaligned_points_per_megapixel', 0.0, 1e6)
         check_range(self, 'detach_window_images', 1, 10**6)
         check_range(self, 'detach_deviation_min_m', 0.0, 1000.0, low_open=True)

@@ -48,7 +48,9 @@ round predicted from the block the last one left (:class:`PassRounds`: what they
 
 The caller refines the block again afterwards (``Pipeline.finish``), then cuts loose for good
 the runs the refined block puts off the GNSS now (:func:`detach_after_pass`, the same detector),
-in rounds each followed by a refinement until one cuts nothing.
+in rounds each followed by a refinement until one cuts nothing, and then matches the pairs of
+the images left unaligned once more from that block (``unaligned_only``,
+``rematch_after_cut``).
 """
 
 from __future__ import annotations
@@ -109,6 +111,8 @@ class DensifyStats:
     raised: int = 0  # ... skipped: on a raised structure (raised_above_ground_m)
     images_described: int = 0
     errors: int = 0  # images or pairs that failed (counted, skipped)
+    rematch_predicted: int = 0  # unaligned images predicted again after the cut
+    rematch_linked_pairs: int = 0  # ... and their pairs linked (rematch_after_cut)
     time_s: float = 0.0
     rounds: int = 0  # rounds of the pass that ran (pass_rounds)
     skipped: str = ''  # why the pass did not run (the block too far from the GNSS)
@@ -553,7 +557,8 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
             config: DensifyConfig, *, turns: Mapping[int, bool], overlap_min: float,
             ground_height_m: float, clock: Callable[[], float] = time.perf_counter,
             stats: DensifyStats | None = None, deviation_m: float | None = None,
-            share: float = 1.0, rounds: PassRounds | None = None) -> DensifyStats:
+            share: float = 1.0, rounds: PassRounds | None = None,
+            unaligned_only: bool = False) -> DensifyStats:
     """Run the second pass (module doc) on a refined ``smoother``; ``frontend`` is configured
     for refined predictions (its matching sigmas and search radii from ``config``), ``frames``
     are the survey's images again (other stamps are skipped), ``turns`` the strip-end turn
@@ -562,7 +567,9 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     the block's now). A round of the pass in rounds (``DensifyConfig.pass_rounds``, run by
     the caller, which refines between them, ``rounds`` shared by them): ``share`` of the
     planned pairs, those whose two images were flown closest in time; the runs are cut and
-    the unaligned images predicted in the first round only. Never raises for a bad image or
+    the unaligned images predicted in the first round only. ``unaligned_only``: nothing is
+    cut and only the pairs of the images unaligned now are matched, whatever the gate (after
+    the cut for good: ``DensifyConfig.rematch_after_cut``). Never raises for a bad image or
     pair: counted in ``errors``."""
     if not 0.0 < share <= 1.0:
         raise ValueError(f'share must be in (0, 1], not {share}')
@@ -573,11 +580,14 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     if rounds is not None:
         rounds.done += 1
     runs: list[dict[int, CameraPose]] = []
-    if config.detach_runs and first_round:
+    if config.detach_runs and first_round and not unaligned_only:
         runs, stats.detach_limit_m = _detached_runs(smoother, config)
     moved = {stamp: pose for run in runs for stamp, pose in run.items()}
     lost = unaligned_predictions(smoother, config) \
-        if config.match_unaligned and first_round else {}
+        if (config.match_unaligned or unaligned_only) and first_round else {}
+    if unaligned_only and not lost:
+        stats.time_s = clock() - t0
+        return stats
     if moved or lost:
         # An unaligned image's own observations were all rejected or never triangulated:
         # cut too, so the next refinement does not judge them again.
@@ -591,7 +601,7 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     # pulled back onto the GNSS predicted pairs a row off (3758-image survey, gated on the
     # split block: pair precision 99.1 -> 86.0 %).
     deviation = _gate_deviation_m(smoother, config) if deviation_m is None else deviation_m
-    gated = deviation > config.block_gnss_deviation_max_m
+    gated = deviation > config.block_gnss_deviation_max_m and not unaligned_only
     if gated:
         stats.skipped = (f'the refined block strays {deviation:.2f} m from the GNSS track '
                          f'(> block_gnss_deviation_max_m {config.block_gnss_deviation_max_m})')
@@ -600,7 +610,7 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
         stats.skipped += f'; only the pairs of the {len(lost)} unaligned images tried'
     poses = {c.stamp_ns: c.pose for c in smoother.camera_estimates() if c.aligned}
     block_poses = {**poses, **moved}  # the block's own (a free end's second prediction)
-    ends = free_end_poses(smoother, config, turns) if first_round else []
+    ends = free_end_poses(smoother, config, turns) if first_round and not unaligned_only else []
     stats.free_end_runs = len(ends)
     stats.free_end_images = sum(len(end) for end in ends)
     poses.update({s: p for end in ends for s, p in end.items()})
@@ -611,7 +621,7 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     fh = frontend.config.matching.feature_height_m
     surfaces = _surfaces(smoother, poses, fh, ground_height_m, config.ground_cell_m)
     pairs = plan_pairs(smoother, poses, surfaces, config, overlap_min, rounds)
-    if gated:
+    if gated or unaligned_only:
         pairs = [p for p in pairs if p[0] in lost or p[1] in lost]
     # The cut and predicted images are in this round only: all of their pairs are tried now.
     pairs = closest_in_time(pairs, share, always=moved.keys())
@@ -630,10 +640,11 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
     matched: list[_Matched] = []
     order = {s: i for i, s in enumerate(sorted(poses))}
     tracked = _Tracked(order, config)
+    last_needed = max((b for _, b, _ in pairs), default=0)
     for frame in frames:
-        if not pairs:
-            break
         stamp = int(frame.stamp_ns)
+        if not pairs or stamp > last_needed:  # every image a pair needs was read
+            break
         if stamp not in partners and stamp not in last_use:
             continue
         # Plain and made-up descriptions as its pairs need them (one extraction).

@@ -423,6 +423,7 @@ class Pipeline:
                 # run detector sees the block the GNSS holds (the gate judged it before).
                 up = self.smoother.refine(gnss_increments=False, tiles=False)
                 release_freed_memory()
+            rematched = False
             if second_pass:
                 changed = False
                 rounds, shared = cfg.densify.pass_rounds, PassRounds()
@@ -441,13 +442,23 @@ class Pipeline:
                         release_freed_memory()
                 if changed:
                     up = self._cut_for_good(cfg.densify.detach_after_pass_rounds, up)
+                if cfg.densify.rematch_after_cut and self.densify_stats.detached_after_images:
+                    # The images left unaligned by the cut (or by the pass): their pairs
+                    # once more, predicted from the block the cut left; the last refinement
+                    # below judges the ties.
+                    again = self._densify(revisit(), DensifyStats(), None, share=1.0,
+                                          rounds=PassRounds(), unaligned_only=True)
+                    self.densify_stats.rematch_predicted = again.unaligned_predicted
+                    self.densify_stats.rematch_linked_pairs = again.linked_pairs
+                    self.densify_stats.time_s += again.time_s
+                    rematched = again.changed_block
             elif cut_only:
                 stats.skipped = 'no second pass (only the cut of detached runs)'
                 self.densify_stats = stats
                 up = self._cut_for_good(cfg.densify.detach_rounds_without_pass, up)
             # ... and the tiles (both only here: they spread or smooth what the cuts judge).
             if searched and (cfg.smoother.gnss_increments_in_refinement
-                             or cfg.smoother.refine_tile_sweeps):
+                             or cfg.smoother.refine_tile_sweeps or rematched):
                 up = self.smoother.refine()
                 release_freed_memory()
             # The global solution judges every observation again: its counts replace the
@@ -473,8 +484,8 @@ class Pipeline:
         return up
 
     def _densify(self, frames: Iterable[Frame], stats: DensifyStats,
-                 deviation_m: float | None, *, share: float, rounds: PassRounds
-                 ) -> DensifyStats:
+                 deviation_m: float | None, *, share: float, rounds: PassRounds,
+                 unaligned_only: bool = False) -> DensifyStats:
         """A round of the second pass with a front end that predicts from the refined poses."""
         dc, fc = self.config.densify, self.config.frontend
         frontend = Frontend(pass_frontend_config(fc, dc))
@@ -482,4 +493,5 @@ class Pipeline:
         ground = self._ground_height_m if self._ground_height_m is not None else 0.0
         return densify(self.smoother, frontend, frames, dc, turns=turns,
                        overlap_min=fc.criteria.footprint_overlap_min, ground_height_m=ground,
-                       stats=stats, deviation_m=deviation_m, share=share, rounds=rounds)
+                       stats=stats, deviation_m=deviation_m, share=share, rounds=rounds,
+                       unaligned_only=unaligned_only)

@@ -560,17 +560,18 @@ def test_a_free_strip_end_stepped_in_attitude_is_predicted_from_its_tied_side():
 
 
 def test_a_free_end_pair_is_linked_only_where_both_predictions_agree(frames, survey):
-    # The rule cannot tell which side of a step drifted, so a free end's pairs are matched from
-    # its tied side's bias and from the block's own pose, and linked only where both put the
-    # two images in the same place. Here (3 x 9 images, a 4-image window) the first strip's
-    # start and the last strip's end are free ends; the rule is made to re-predict both, and
+    # The rule cannot tell which side of a step drifted; with free_end_agreement (off by
+    # default) a free end's pairs are matched from its tied side's bias and from the block's
+    # own pose, and linked only where both put the two images in the same place. Here (3 x 9
+    # images, a 4-image window) the first strip's start and the last strip's end are free
+    # ends; the rule is made to re-predict both, and
     # the first is turned 1.5 deg about north in the block (as utility seed 2's end rode off;
     # a module at this height): its pairs disagree and are dropped, the untouched end's agree.
     pipe, _ = _run(frames, False)
     sm = pipe.smoother
     turns = {s: st.strip_end_turn for s, st in pipe._stats.items()}
     config = DensifyConfig(free_end_window_images=3, free_end_step_min_deg=1e-3,
-                           free_end_noise_factor=0.0)
+                           free_end_noise_factor=0.0, free_end_agreement=True)
     ends = free_end_poses(sm, config, turns)
     assert [{survey.truth.strips[s] for s in end} for end in ends] == [{0}, {2}]
     turn = cv2.Rodrigues(np.array([0.0, np.radians(1.5), 0.0]))[0]
@@ -756,3 +757,29 @@ def test_a_gated_pass_still_tries_the_unaligned_images(frames, survey, when_gate
     assert np.linalg.norm(err[cam.stamp_ns] - block) < 0.3, err[cam.stamp_ns] - block
     metrics = tie_point_metrics(survey.truth, tie_rows(final.tie_points))
     assert metrics['pair_precision'] >= 0.995
+
+
+def test_an_image_left_unaligned_is_matched_again_from_the_block_alone(frames, survey):
+    # After the cut for good (DensifyConfig.rematch_after_cut): image 13 cut loose as a
+    # single image keeps no tie point; only its pairs are matched again, nothing is cut.
+    pipe, _ = _run(frames, True)
+    sm, stamp = pipe.smoother, frames[13].stamp_ns
+    sm.detach({stamp: sm.prior(stamp).pose})
+    assert not {c.stamp_ns: c for c in sm.camera_estimates()}[stamp].aligned
+    frontend = Frontend(pass_frontend_config(FrontendConfig(), DensifyConfig()))
+    stats = densify(sm, frontend, iter(frames), DensifyConfig(), turns={}, overlap_min=0.5,
+                    ground_height_m=pipe.ground_height_m or 0.0, unaligned_only=True)
+    assert (stats.detached_runs, stats.unaligned_predicted, stats.split_pairs) == (0, 1, 0)
+    assert 1 <= stats.linked_pairs <= stats.candidate_pairs <= DensifyConfig().pairs_per_image_max
+    assert stats.images_described <= stats.candidate_pairs + 1  # its pairs' images only
+    sm.refine()
+    cams = {c.stamp_ns: c for c in sm.camera_estimates()}
+    assert cams[stamp].aligned
+    err = {s: c.pose.position_enu_m - survey.truth.poses[s].position_enu_m
+           for s, c in cams.items() if c.aligned}
+    block = np.median([e for s, e in err.items() if s != stamp], axis=0)
+    assert np.linalg.norm(err[stamp] - block) < 0.3, err[stamp] - block
+    # With nothing unaligned there is nothing to match (and no image is read).
+    again = densify(sm, frontend, iter(()), DensifyConfig(), turns={}, overlap_min=0.5,
+                    ground_height_m=0.0, unaligned_only=True)
+    assert (again.candidate_pairs, again.images_described) == (0, 0)
