@@ -450,6 +450,7 @@ class Pipeline:
                                           rounds=PassRounds(), unaligned_only=True)
                     self.densify_stats.rematch_predicted = again.unaligned_predicted
                     self.densify_stats.rematch_linked_pairs = again.linked_pairs
+                    self.densify_stats.errors += again.errors  # its bad images counted too
                     self.densify_stats.time_s += again.time_s
                     rematched = again.changed_block
             elif cut_only:
