@@ -609,15 +609,14 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
             return stats
         stats.skipped += f'; only the pairs of the {len(lost)} unaligned images tried'
     poses = {c.stamp_ns: c.pose for c in smoother.camera_estimates() if c.aligned}
-    block_poses = {**poses, **moved}  # the block's own (a free end's second prediction)
+    # The block's own poses (a free end's second prediction, free_end_agreement).
+    block_poses = {**poses, **moved} if config.free_end_agreement else {}
     ends = free_end_poses(smoother, config, turns) if first_round and not unaligned_only else []
     stats.free_end_runs = len(ends)
     stats.free_end_images = sum(len(end) for end in ends)
     poses.update({s: p for end in ends for s, p in end.items()})
     poses.update(moved)  # a detached image left with no track of its own is matched too
-    # The free ends' pairs are matched from both predictions (free_end_agreement).
-    twice = {s for end in ends for s in end} - moved.keys() if config.free_end_agreement \
-        else set()
+    twice = {s for end in ends for s in end} - moved.keys() if block_poses else set()
     fh = frontend.config.matching.feature_height_m
     surfaces = _surfaces(smoother, poses, fh, ground_height_m, config.ground_cell_m)
     pairs = plan_pairs(smoother, poses, surfaces, config, overlap_min, rounds)
@@ -665,14 +664,15 @@ def densify(smoother: Smoother, frontend: Frontend, frames: Iterable[Frame],
             old = (stored_poor if poor_pair else stored).get(a)
             if old is None:
                 continue
+            described_b = new_poor if poor_pair else new
             try:
                 shift = tracked.shift_m(a, stamp)
-                m = _match(smoother, frontend, old, new_poor if poor_pair else new, poses,
-                           surfaces, config, shift_b_m=shift)
+                m = _match(smoother, frontend, old, described_b, poses, surfaces, config,
+                           shift_b_m=shift)
                 if m is not None and (a in twice or stamp in twice):
                     stats.free_end_pairs += 1
-                    other = _match(smoother, frontend, old, new_poor if poor_pair else new,
-                                   block_poses, surfaces, config, shift_b_m=shift)
+                    other = _match(smoother, frontend, old, described_b, block_poses,
+                                   surfaces, config, shift_b_m=shift)
                     if not _same_place(m, other, config.consensus_tolerance_m):
                         stats.rejected_free_end += 1
                         m = None
