@@ -9,7 +9,9 @@ scores the cameras with the evaluator. ``--ties``:
 * ``clean``: without the observations the truth calls wrong (farther than ``--wrong-m`` from
   their track's median surface point);
 * ``perfect``: the clean tracks re-made as exact projections of their mean surface point plus
-  Gaussian noise (``--noise-px``): the same track structure with perfect association.
+  Gaussian noise (``--noise-px``, 0.13 px: the real endpoints' error across their segment,
+  where they weigh; at 0.25 px the "perfect" ties were noisier than the real ones there,
+  session 35): the same track structure with perfect association.
 
 A line endpoint keeps its segment direction from the CSV (``line_angle_rad``; a run from before
 that column has none, and every observation is then weighed as a point), so the smoother weighs
@@ -18,7 +20,13 @@ weighs all alike). The priors get the simulator's default sensor sigmas (the run
 read). Prints the camera errors after the best-fit similarity, the mean rotation error vector (a
 common tilt shows there) and the reprojection RMS of the estimate against that of the truth poses
 with the same tracks: equal costs with different poses mean the tie points cannot tell them
-apart.
+apart. ``--start`` says where the solve starts: ``priors`` (default) is batch LM from the priors
+(``Smoother.batch_adjust``, the reference); ``incremental`` is the pipeline's last refinement
+(``Smoother.refine``) from the window-by-window solution the feed built (it restarts from the
+priors when that strayed, ``restarted``); ``run`` the same refinement from the run's own
+cameras (``RUN/cameras.csv``, the pipeline's result): where it ends tells whether the run
+stopped at a minimum; ``truth`` from the truth poses: where that ends is the cost's own
+minimum, so an error left there is the model's (ties and priors), not the solver's.
 
     nice -n 10 .venv/bin/python bench/refine_ties.py RUN --truth TRUTH --ties clean [--images 340]
 """
@@ -74,8 +82,20 @@ def _residual_rms(sm: Smoother) -> float:
     return float(np.sqrt(np.mean(r ** 2))) if len(r) else float('nan')
 
 
+def _move_to(sm: Smoother, poses: dict) -> None:
+    """Every camera with a pose in ``poses`` (stamp -> CameraPose) there, every tie point
+    intersected again at the poses."""
+    for c in sm._cams:
+        if c.stamp_ns in poses:
+            t = poses[c.stamp_ns]
+            c.pose = gtsam.Pose3(gtsam.Rot3(t.enu_from_optical), t.position_enu_m)
+    for t in sm._tracks.values():
+        if t.point is not None:
+            t.point = sm._dlt(t, [k for k, a in enumerate(t.active) if a])[0]
+
+
 def run(run_dir: Path, truth_dir: Path, ties: str, *, images: int, noise_px: float,
-        wrong_m: float, smoother: dict, seed: int) -> dict:
+        wrong_m: float, smoother: dict, seed: int, start: str = 'priors') -> dict:
     truth = load_truth(truth_dir)
     stamps, priors = _poses_from_rows(read_cameras_csv(run_dir / 'priors.csv'), truth.enu)
     if images:
@@ -108,9 +128,19 @@ def run(run_dir: Path, truth_dir: Path, ties: str, *, images: int, noise_px: flo
     t0 = time.process_time()
     for s, p in zip(stamps, priors, strict=True):
         sm.add_image(int(s), PosePrior(p, sigma, att), intr, by_image.get(int(s), []))
-    sm.batch_adjust()
+    if start == 'priors':
+        sm.batch_adjust()
+        restarted = False
+    else:
+        if start == 'truth':
+            _move_to(sm, truth.poses)
+        elif start == 'run':
+            _move_to(sm, dict(zip(*_poses_from_rows(read_cameras_csv(run_dir / 'cameras.csv'),
+                                                    truth.enu), strict=True)))
+        restarted = sm.refine().restarted  # from the priors after all if it strayed
     est = sm.camera_estimates()
-    out = {'ties': ties, 'images': len(stamps), 'observations': int(keep.sum()),
+    out = {'ties': ties, 'start': start, 'restarted': restarted, 'images': len(stamps),
+           'observations': int(keep.sum()),
            'line_endpoints': int((keep & np.isfinite(angle)).sum()),
            'wrong_dropped': int((~good).sum()) if ties != 'raw' else 0,
            'cpu_s': round(time.process_time() - t0, 1)}
@@ -127,12 +157,7 @@ def run(run_dir: Path, truth_dir: Path, ties: str, *, images: int, noise_px: flo
     out['mean_rotation_vector_deg_enu'] = rv.mean(axis=0).round(3).tolist()
     out['residual_rms_px'] = round(_residual_rms(sm), 3)
     # The truth poses with the same tracks (points intersected at them): the cost to beat.
-    for c in sm._cams:
-        t = truth.poses[c.stamp_ns]
-        c.pose = gtsam.Pose3(gtsam.Rot3(t.enu_from_optical), t.position_enu_m)
-    for t in sm._tracks.values():
-        if t.point is not None:
-            t.point = sm._dlt(t, [k for k, a in enumerate(t.active) if a])[0]
+    _move_to(sm, truth.poses)
     out['truth_residual_rms_px'] = round(_residual_rms(sm), 3)
     return out
 
@@ -143,15 +168,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument('--truth', type=Path, required=True)
     parser.add_argument('--ties', choices=('raw', 'clean', 'perfect'), default='clean')
     parser.add_argument('--images', type=int, default=0, help='the first N images (0: all)')
-    parser.add_argument('--noise-px', type=float, default=0.25)
+    parser.add_argument('--noise-px', type=float, default=0.13)
     parser.add_argument('--wrong-m', type=float, default=0.25)
     parser.add_argument('--seed', type=int, default=1)
+    parser.add_argument('--start', choices=('priors', 'incremental', 'run', 'truth'),
+                        default='priors',
+                        help='batch LM from the priors, or the last refinement from the '
+                        'incremental solution, the run\'s cameras or the truth poses')
     parser.add_argument('--smoother', type=json.loads, default={},
                         help='SmootherConfig overrides, e.g. \'{"pixel_sigma_px": 0.5}\'')
     args = parser.parse_args(argv)
     print(json.dumps(run(args.run, args.truth, args.ties, images=args.images,
                          noise_px=args.noise_px, wrong_m=args.wrong_m, smoother=args.smoother,
-                         seed=args.seed)))
+                         seed=args.seed, start=args.start)))
     return 0
 
 

@@ -66,6 +66,29 @@ def test_cameras_are_close_to_the_truth_after_a_similarity(run):
     assert report['tie_points']['pair_precision'] > 0.9
 
 
+def test_refine_ties_from_the_run_stays_and_exact_ties_from_the_truth_stay_true(run):
+    # bench/refine_ties.py on the run's CSVs: the last refinement again from the run's own
+    # cameras on its kept observations ends where the run did, and exact ties refined from the
+    # truth poses stay at the truth (the cost's minimum is there when the ties are).
+    import sys
+
+    from pv_thermal_matcher.sim.evaluate import evaluate_run
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / 'bench'))
+    import refine_ties
+
+    out, _ = run
+    own = evaluate_run(out, SAMPLE / 'truth')['cameras']['position_rmse_helmert']
+    common = dict(images=0, noise_px=0.01, wrong_m=0.25, smoother={}, seed=1)
+    again = refine_ties.run(out, SAMPLE / 'truth', 'raw', start='run', **common)
+    assert again['start'] == 'run' and not again['restarted']
+    assert again['aligned'] == IMAGES
+    for axis in ('x_m', 'y_m', 'z_m'):
+        assert abs(again['position_rmse_helmert'][axis] - own[axis]) < 0.005, (again, own)
+    exact = refine_ties.run(out, SAMPLE / 'truth', 'perfect', start='truth', **common)
+    assert exact['position_rmse_helmert']['xyz_m'] < 0.02, exact
+    assert exact['residual_rms_px'] < 0.1 and exact['truth_residual_rms_px'] < 0.1, exact
+
+
 def test_tie_points_mcap_holds_the_frame_outputs_and_the_final_survey(run):
     out, _ = run
     messages, complete = read_mcap_log(out / 'tie_points.mcap')
