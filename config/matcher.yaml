@@ -253,6 +253,8 @@ matcher_node:
     smoother.global_max_iterations: 40
     # smoother.global_relative_error_tol (float; see PipelineConfig)
     smoother.global_relative_error_tol: 0.0001
+    # smoother.last_refinement_rounds (int; see PipelineConfig)
+    smoother.last_refinement_rounds: 2
     # smoother.refine_max_observations (int; see PipelineConfig)
     smoother.refine_max_observations: 200000
     # ... but every image keeps at least this share of its tracks

@@ -658,6 +658,14 @@ class SmootherConfig:
     # strips (test_densify) followed the GNSS to 0.35 m instead of 0.19 m (909 tracks split,
     # not 614). So 1e-4 until the cuts are judged on converged blocks.
     global_relative_error_tol: float = 1e-4
+    # Rounds of the last refinement: the first judges every observation again against the
+    # global solution (3 x RMSE, then solved once more without the rejected); each further
+    # round solves the block again on the observations the round before kept and rejects at
+    # its own, smaller RMSE. With 2 (session 35) the 1000-image surveys' rotation median
+    # went dense 0.049 -> 0.038 deg, utility seed 2 0.068 -> 0.058, seed 0 0.032 as before,
+    # the 11 small surveys as before or a few mm better; batch LM from the priors on the kept
+    # ties had shown the gap (0.035 / 0.060 deg). 1: the single round.
+    last_refinement_rounds: int = 2
     # Observations in the global LM at most (0: no limit); beyond it each image gets an equal
     # share from its longest tracks (the largest share within the limit; the limit was once
     # only divided by the images, and long tracks took the LM to 333k observations at 1000
@@ -733,11 +741,13 @@ class SmootherConfig:
                      'window_max_iterations',
                      'global_max_iterations', 'refine_max_observations', 'refine_min_share',
                      'refine_tile_sweeps', 'refine_share_cells',
-                     'min_aligned_observations', 'post_adjustment_max_rounds'):
+                     'min_aligned_observations', 'post_adjustment_max_rounds',
+                     'last_refinement_rounds'):
             if isinstance(getattr(self, name), bool) or not isinstance(getattr(self, name), int):
                 msg = f'SmootherConfig.{name} must be an integer, got {getattr(self, name)!r}'
                 raise ConfigError(msg)
         check_range(self, 'min_resection_points', 4, 10000)
+        check_range(self, 'last_refinement_rounds', 1, 10)
         check_range(self, 'window_images', 1, 1000)
         check_range(self, 'window_max_tie_points', 10, 1000000)
         check_range(self, 'window_max_iterations', 1, 1000)

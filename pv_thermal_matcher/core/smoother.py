@@ -1098,8 +1098,8 @@ class Smoother:
             self._update_aligned(range(len(self._cams)))
         return counts
 
-    def refine(self, *, gnss_increments: bool | None = None, tiles: bool = True
-               ) -> SmootherUpdate:
+    def refine(self, *, gnss_increments: bool | None = None, tiles: bool = True,
+               rejudge: bool = True) -> SmootherUpdate:
         """Global batch LM over every image, from the incremental solution, with the
         post-adjustment rejection; ``rejected_by_stamp`` tells which images lost what.
         ``gnss_increments`` overrides ``gnss_increments_in_refinement`` for this call (a
@@ -1107,7 +1107,9 @@ class Smoother:
         spread a run's step into its neighbours). ``tiles``: after a capped global solve, the
         sweeps of ``refine_tile_sweeps`` (:meth:`_sweep_tiles`); the pipeline's intermediate
         refinements go without (they judge the block's shape, and the tiles cost a global solve
-        each).
+        each). ``rejudge`` False keeps the observations an earlier refinement rejected out (a
+        further round of the post-adjustment rejection on the kept ones, as
+        ``last_refinement_rounds`` runs it); True gives every one its chance again.
 
         A window-by-window solution can drift along long strips (metres after ~100 images),
         and LM from a bent block stops in a bent block. When the solution strays from the GNSS
@@ -1129,8 +1131,9 @@ class Smoother:
         up = SmootherUpdate()
         # The window rejections were made against partial solutions: judge every observation
         # again against the global one (the Cauchy kernel carries the start).
-        for t in self._tracks.values():
-            t.activate_all()
+        if rejudge:
+            for t in self._tracks.values():
+                t.activate_all()
         # Tracks that could not be triangulated early may have enough aligned views now.
         self._triangulate([tid for tid, t in self._tracks.items() if t.point is None], up)
         self._global(up, wide=False, gnss_increments=gnss_increments, tiles=tiles)

@@ -147,6 +147,24 @@ def test_post_adjustment_criterion_rejects_gross_errors_iteratively():
     assert once[:50].any()
 
 
+def test_a_further_refinement_round_keeps_the_rejected_out_and_rejudge_brings_them_back(survey):
+    # last_refinement_rounds: a round after the first solves on what the one before kept
+    # (rejudge=False) and may reject more at its smaller RMSE, never take one back; a plain
+    # refine() gives every observation its chance again against the solution.
+    sm = Smoother(CONFIG)
+    _run(survey, sm)
+    first = sm.refine()
+    total, used = sm.observation_counts()
+    assert sum(first.rejected_by_stamp.values()) > 0 and used < total
+    again = sm.refine(rejudge=False)
+    total2, used2 = sm.observation_counts()
+    assert total2 == total
+    assert used2 == used - sum(again.rejected_by_stamp.values()) <= used
+    sm.refine()
+    # judged again against the solution, some of the first round's rejections are back
+    assert sm.observation_counts()[1] > used2
+
+
 def test_smoother_config_names_the_bad_field():
     with pytest.raises(ConfigError, match='window_images'):
         SmootherConfig(window_images=0)
@@ -160,6 +178,10 @@ def test_smoother_config_names_the_bad_field():
         SmootherConfig(refine_attitude_model='kalman')
     with pytest.raises(ConfigError, match='refine_attitude_bias_tau_s'):
         SmootherConfig(refine_attitude_bias_tau_s=0.0)
+    with pytest.raises(ConfigError, match='last_refinement_rounds'):
+        SmootherConfig(last_refinement_rounds=0)
+    with pytest.raises(ConfigError, match='last_refinement_rounds'):
+        SmootherConfig(last_refinement_rounds=1.5)
 
 
 def test_the_global_lm_stops_at_its_relative_tolerance(run, survey):
