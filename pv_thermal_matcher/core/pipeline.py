@@ -465,11 +465,11 @@ class Pipeline:
             # Further rounds of the last refinement, each on the observations the one before
             # kept (SmootherConfig.last_refinement_rounds); their rejections add up.
             for _ in range(cfg.smoother.last_refinement_rounds - 1):
-                again = self.smoother.refine(rejudge=False)
+                more = self.smoother.refine(rejudge=False)
                 release_freed_memory()
                 for stamp, n in up.rejected_by_stamp.items():
-                    again.rejected_by_stamp[stamp] = again.rejected_by_stamp.get(stamp, 0) + n
-                up = again
+                    more.rejected_by_stamp[stamp] = more.rejected_by_stamp.get(stamp, 0) + n
+                up = more
             # The global solution judges every observation again: its counts replace the
             # window counts made against partial solutions.
             for stamp, stats in self._stats.items():

@@ -1109,7 +1109,8 @@ class Smoother:
         refinements go without (they judge the block's shape, and the tiles cost a global solve
         each). ``rejudge`` False keeps the observations an earlier refinement rejected out (a
         further round of the post-adjustment rejection on the kept ones, as
-        ``last_refinement_rounds`` runs it); True gives every one its chance again.
+        ``last_refinement_rounds`` runs it; a restart from the priors, below, judges them all
+        again); True gives every one its chance again.
 
         A window-by-window solution can drift along long strips (metres after ~100 images),
         and LM from a bent block stops in a bent block. When the solution strays from the GNSS
